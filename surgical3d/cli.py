@@ -1,0 +1,185 @@
+"""The ``surgical3d`` command line: parses, loads the recipe, calls the stage function.
+
+Errors a user can cause (:class:`Surgical3DError`) print one line and exit with status 2;
+``--debug`` shows the traceback instead. Progress bars live here, not in the library.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from .errors import Surgical3DError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Synthetic and pseudo-labelled stereo endoscopy data with exact 3D geometry.")
+_STATE = {"debug": False, "quiet": False}
+
+
+Debug = Annotated[bool, typer.Option("--debug", help="Show tracebacks and debug logs.")]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or info logs.")]
+
+
+def _set_flags(debug: bool, quiet: bool) -> None:
+    _STATE["debug"] = _STATE["debug"] or debug
+    _STATE["quiet"] = _STATE["quiet"] or quiet
+    level = logging.DEBUG if _STATE["debug"] else (logging.WARNING if _STATE["quiet"] else logging.INFO)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+    # PyOpenGL's notice about its optional accelerator module is noise for users.
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+
+
+@app.callback()
+def _main(debug: Debug = False, quiet: Quiet = False) -> None:
+    _STATE.update(debug=False, quiet=False)
+    _set_flags(debug, quiet)
+
+
+@contextmanager
+def _user_errors() -> Iterator[None]:
+    try:
+        yield
+    except Surgical3DError as err:
+        if _STATE["debug"]:
+            raise
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+
+
+class _Progress:
+    """A tqdm bar created on the first report, once the library knows the total."""
+
+    def __init__(self, desc: str):
+        self.desc, self.bar = desc, None
+
+    def __call__(self, n: int, total: int) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=self.desc, unit="pair", disable=_STATE["quiet"], file=sys.stderr)
+        self.bar.update(n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _parse_shard(value: str | None) -> tuple[int, int] | None:
+    if value is None:
+        return None
+    from .errors import DatasetError
+
+    try:
+        i, n = (int(x) for x in value.split("/"))
+    except ValueError:
+        raise DatasetError("--shard", f"expected I/N (e.g. 0/4), got {value!r}") from None
+    return i, n
+
+
+@app.command()
+def render(
+    recipe: Annotated[Path, typer.Option("--recipe", "-r", help="Recipe TOML.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory.")],
+    num_samples: Annotated[int | None, typer.Option(help="Override render.num_samples.")] = None,
+    workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
+    shard: Annotated[str | None, typer.Option(help="Render only shard I of N (I/N), for array jobs.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Recipe override key=value (repeatable).")] = None,
+    keep_usd: Annotated[bool, typer.Option(help="Keep each sample's USD stage under DIR/usd.")] = False,
+    overwrite: Annotated[bool, typer.Option(help="Delete this directory's dataset first.")] = False,
+    debug: Debug = False,
+    quiet: Quiet = False,
+) -> None:
+    """Render a synthetic dataset (resumes an interrupted run)."""
+    _set_flags(debug, quiet)
+    from .pipeline import render_dataset
+    from .recipe import load_recipe
+
+    with _user_errors():
+        overrides = list(set_ or [])
+        if num_samples is not None:
+            overrides.append(f"render.num_samples={num_samples}")
+        rec = load_recipe(recipe, overrides)
+        sh = _parse_shard(shard)
+        bar = _Progress("render")
+        try:
+            res = render_dataset(rec, out, workers=workers, shard=sh, overwrite=overwrite, keep_usd=keep_usd,
+                                 progress=bar)
+        finally:
+            bar.close()
+        done = "dataset complete" if res["finalized"] else "other shards still missing"
+        typer.echo(f"{out}: {res['rendered']} shards rendered, {res['skipped']} already there; {done}", err=True)
+
+
+@app.command()
+def compose(
+    recipe: Annotated[Path, typer.Option("--recipe", "-r", help="Recipe TOML.")],
+    index: Annotated[int, typer.Option("--index", "-i", help="Sample index.")] = 0,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Stage file (.usda).")] = Path("scene.usda"),
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Recipe override key=value.")] = None,
+) -> None:
+    """Write one sample's USD stage (open it in usdview / Omniverse)."""
+    from .compose import compose_to_file
+    from .recipe import load_recipe
+
+    with _user_errors():
+        rec = load_recipe(recipe, list(set_ or []))
+        path = compose_to_file(rec, index, output)
+        typer.echo(str(path))
+
+
+@app.command()
+def validate(
+    root: Annotated[Path, typer.Argument(help="Dataset directory.")],
+    rows_per_shard: Annotated[int, typer.Option(help="Rows per shard whose geometry is checked.")] = 2,
+) -> None:
+    """Check schema, manifest counts and checksums, and geometry; exit 1 on any defect."""
+    from .validate import validate_dataset
+
+    with _user_errors():
+        defects = validate_dataset(root, rows_per_shard=rows_per_shard)
+    for d in defects:
+        typer.echo(str(d))
+    if defects:
+        typer.echo(f"{root}: {len(defects)} defects", err=True)
+        raise typer.Exit(1)
+    typer.echo(f"{root}: ok")
+
+
+@app.command()
+def preview(
+    root: Annotated[Path, typer.Argument(help="Dataset directory.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="PNG to write.")] = Path("grid.png"),
+    n: Annotated[int, typer.Option(help="Pairs to show.")] = 8,
+) -> None:
+    """Contact sheet: left RGB | right RGB | depth | instances, one pair per line."""
+    from .card import write_preview
+    from .errors import DatasetError
+
+    with _user_errors():
+        if write_preview(root, output, n) is None:
+            raise DatasetError(root, "no shards to preview")
+        typer.echo(str(output))
+
+
+@app.command()
+def info(root: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
+    """Counts, sizes and statistics of every randomised numeric parameter."""
+    from .info import dataset_info
+
+    with _user_errors():
+        typer.echo(dataset_info(root))
+
+
+def main() -> None:
+    """Console entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,493 @@
+"""Recipes: typed, frozen, strict TOML configs for a synthetic dataset.
+
+A recipe has a ``[render]`` section (resolution, sample counts, sharding, splits, seed, image
+format) and a ``[scene]`` section (template, camera rig, light, assets). Every randomised value
+is a :class:`Dist`, written in TOML as a number (constant) or a one-key table::
+
+    baseline_m = 0.005                              # constant
+    baseline_m = { uniform = [0.0035, 0.0065] }
+    baseline_m = { loguniform = [0.03, 0.15] }
+    baseline_m = { normal = [0.005, 0.0005], low = 0.004, high = 0.006 }   # truncated
+    baseline_m = { choice = [0.004, 0.005], weights = [0.3, 0.7] }
+
+Unknown keys, wrong types and broken rules raise :class:`RecipeError` naming the file, the
+dotted key, the value and the rule.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomllib
+
+from .errors import RecipeError
+
+IMAGE_FORMATS = ("png", "jpeg")
+BACKENDS = ("auto", "egl", "osmesa")
+DIST_KINDS = ("uniform", "loguniform", "normal", "choice")
+
+
+@dataclass(frozen=True)
+class Dist:
+    """A scalar distribution: ``constant``, ``uniform``, ``loguniform``, truncated ``normal``
+    or weighted ``choice``. ``sample(rng)`` draws one float."""
+
+    kind: str
+    args: tuple[float, ...]
+    low: float = -math.inf
+    high: float = math.inf
+    weights: tuple[float, ...] | None = None
+
+    def sample(self, rng: np.random.Generator) -> float:
+        """One draw from ``rng`` (always consumes the same number of draws for a kind)."""
+        if self.kind == "constant":
+            return float(self.args[0])
+        if self.kind == "uniform":
+            return float(rng.uniform(self.args[0], self.args[1]))
+        if self.kind == "loguniform":
+            return float(math.exp(rng.uniform(math.log(self.args[0]), math.log(self.args[1]))))
+        if self.kind == "normal":
+            # Inverse-CDF truncation: one uniform draw, always inside [low, high].
+            from statistics import NormalDist
+
+            nd = NormalDist(self.args[0], self.args[1])
+            lo = nd.cdf(self.low) if math.isfinite(self.low) else 0.0
+            hi = nd.cdf(self.high) if math.isfinite(self.high) else 1.0
+            q = float(rng.uniform(lo, hi))
+            q = min(max(q, 1e-12), 1 - 1e-12)
+            return float(min(max(nd.inv_cdf(q), self.low), self.high))
+        if self.kind == "choice":
+            p = np.asarray(self.weights, dtype=float)
+            return float(self.args[int(rng.choice(len(self.args), p=p / p.sum()))])
+        raise AssertionError(self.kind)
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """The closed interval every draw lies in."""
+        if self.kind == "constant":
+            return (self.args[0], self.args[0])
+        if self.kind in ("uniform", "loguniform"):
+            return (self.args[0], self.args[1])
+        if self.kind == "normal":
+            return (self.low, self.high)
+        return (min(self.args), max(self.args))
+
+    @staticmethod
+    def constant(value: float) -> Dist:
+        """A distribution that always returns ``value``."""
+        return Dist("constant", (float(value),))
+
+
+def _parse_dist(key: str, value: Any) -> Dist:
+    if isinstance(value, bool):
+        raise RecipeError(key, value, "expected a number or a distribution table")
+    if isinstance(value, int | float):
+        return Dist.constant(float(value))
+    if not isinstance(value, dict):
+        raise RecipeError(key, value, "expected a number or a distribution table")
+    kinds = [k for k in value if k in DIST_KINDS]
+    if len(kinds) != 1:
+        raise RecipeError(key, value, f"a distribution table needs exactly one of {list(DIST_KINDS)}")
+    kind = kinds[0]
+    allowed = {kind} | ({"low", "high"} if kind == "normal" else set()) | (
+        {"weights"} if kind == "choice" else set()
+    )
+    for extra in value:
+        if extra not in allowed:
+            raise RecipeError(f"{key}.{extra}", value[extra], f"unknown key (allowed: {sorted(allowed)})")
+    raw = value[kind]
+    if not isinstance(raw, list) or not all(
+        isinstance(v, int | float) and not isinstance(v, bool) for v in raw
+    ):
+        raise RecipeError(f"{key}.{kind}", raw, "expected a list of numbers")
+    args = tuple(float(v) for v in raw)
+    if kind in ("uniform", "loguniform", "normal") and len(args) != 2:
+        raise RecipeError(f"{key}.{kind}", raw, "expected [low, high]" if kind != "normal" else "expected [mean, std]")
+    if kind in ("uniform", "loguniform") and args[0] > args[1]:
+        raise RecipeError(f"{key}.{kind}", raw, "low must be <= high")
+    if kind == "loguniform" and args[0] <= 0:
+        raise RecipeError(f"{key}.{kind}", raw, "loguniform bounds must be > 0")
+    if kind == "normal":
+        low, high = float(value.get("low", -math.inf)), float(value.get("high", math.inf))
+        if args[1] < 0:
+            raise RecipeError(f"{key}.{kind}", raw, "std must be >= 0")
+        if low > high:
+            raise RecipeError(f"{key}.low", low, "low must be <= high")
+        return Dist(kind, args, low=low, high=high)
+    if kind == "choice":
+        if not args:
+            raise RecipeError(f"{key}.choice", raw, "needs at least one value")
+        weights = value.get("weights", [1.0] * len(args))
+        if (
+            not isinstance(weights, list)
+            or len(weights) != len(args)
+            or any(not isinstance(w, int | float) or w < 0 for w in weights)
+            or sum(weights) <= 0
+        ):
+            raise RecipeError(f"{key}.weights", weights, "expected one non-negative weight per choice, not all 0")
+        return Dist(kind, args, weights=tuple(float(w) for w in weights))
+    return Dist(kind, args)
+
+
+def _check_range(key: str, d: Dist, lo: float, hi: float, rule: str) -> None:
+    a, b = d.bounds
+    if a < lo or b > hi:
+        raise RecipeError(key, list(d.args) if d.kind != "constant" else d.args[0], rule)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections. Each field's comment is its documentation; units are in the names.
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """``[render]``: what to render and how to store it."""
+
+    width: int = 320  # pixels per eye
+    height: int = 256
+    num_samples: int = 24  # stereo pairs in the dataset
+    samples_per_shard: int = 8  # rows per Parquet shard
+    seed: int = 0  # every sample draws from default_rng([seed, index])
+    image_format: str = "png"  # png | jpeg (RGB only; depth is always 16-bit PNG)
+    jpeg_quality: int = 95
+    png_compression: int = 1  # 0-9, zlib level for PNG (1: fast, near-best size for renders)
+    depth_scale: float = 1e-5  # metres per 16-bit depth step (1e-5: 10 um, 0.655 m range)
+    splits: dict[str, float] = field(default_factory=lambda: {"train": 0.8, "val": 0.1, "test": 0.1})
+    backend: str = "auto"  # egl | osmesa | auto (egl, then osmesa)
+    znear_m: float = 0.01  # near clip: larger is more exact depth (24-bit z-buffer)
+
+    def validate(self) -> None:
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not 16 <= v <= 8192:
+                raise RecipeError(f"render.{name}", v, "must be in [16, 8192]")
+        if self.num_samples < 1:
+            raise RecipeError("render.num_samples", self.num_samples, "must be >= 1")
+        if self.samples_per_shard < 1:
+            raise RecipeError("render.samples_per_shard", self.samples_per_shard, "must be >= 1")
+        if self.seed < 0:
+            raise RecipeError("render.seed", self.seed, "must be >= 0")
+        if self.image_format not in IMAGE_FORMATS:
+            raise RecipeError("render.image_format", self.image_format, f"must be one of {list(IMAGE_FORMATS)}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise RecipeError("render.jpeg_quality", self.jpeg_quality, "must be in [1, 100]")
+        if not 0 <= self.png_compression <= 9:
+            raise RecipeError("render.png_compression", self.png_compression, "must be in [0, 9]")
+        if not 0 < self.depth_scale <= 1e-2:
+            raise RecipeError("render.depth_scale", self.depth_scale, "must be in (0, 0.01]")
+        if not self.splits or any(v < 0 for v in self.splits.values()) or sum(self.splits.values()) <= 0:
+            raise RecipeError("render.splits", self.splits, "needs non-negative fractions, not all 0")
+        for name in self.splits:
+            if not name.isidentifier() or "-" in name:
+                raise RecipeError(f"render.splits.{name}", self.splits[name], "split names must be identifiers")
+        if self.backend not in BACKENDS:
+            raise RecipeError("render.backend", self.backend, f"must be one of {list(BACKENDS)}")
+        if not 0 < self.znear_m < self.zfar_m:
+            raise RecipeError("render.znear_m", self.znear_m, f"must be in (0, {self.zfar_m})")
+
+    @property
+    def zfar_m(self) -> float:
+        """Far clip: the largest depth the 16-bit PNG can store."""
+        return 65535 * self.depth_scale
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """``[scene.camera]``: the stereo endoscope's intrinsics, baseline and pose."""
+
+    hfov_deg: Dist = Dist("uniform", (55.0, 75.0))  # horizontal field of view of the left eye
+    fy_over_fx: Dist = Dist("uniform", (0.998, 1.002))
+    cx_offset: Dist = Dist("uniform", (-0.05, 0.05))  # principal point shift, fraction of width
+    cy_offset: Dist = Dist("uniform", (-0.02, 0.02))  # fraction of height
+    right_fx_ratio: Dist = Dist.constant(1.0)  # right fx / left fx (a rectified rig: 1)
+    baseline_m: Dist = Dist("uniform", (0.0035, 0.0065))
+    working_distance_m: Dist = Dist("loguniform", (0.04, 0.12))  # lens to look-at point
+    view_angle_deg: Dist = Dist("uniform", (0.0, 40.0))  # optical axis vs tissue normal
+    azimuth_deg: Dist = Dist("uniform", (0.0, 360.0))  # direction the scope comes from
+    roll_deg: Dist = Dist("uniform", (-30.0, 30.0))
+
+    def validate(self) -> None:
+        _check_range("scene.camera.hfov_deg", self.hfov_deg, 1.0, 170.0, "must lie in [1, 170] degrees")
+        _check_range("scene.camera.fy_over_fx", self.fy_over_fx, 0.5, 2.0, "must lie in [0.5, 2]")
+        _check_range("scene.camera.cx_offset", self.cx_offset, -0.4, 0.4, "must lie in [-0.4, 0.4]")
+        _check_range("scene.camera.cy_offset", self.cy_offset, -0.4, 0.4, "must lie in [-0.4, 0.4]")
+        _check_range("scene.camera.right_fx_ratio", self.right_fx_ratio, 0.5, 2.0, "must lie in [0.5, 2]")
+        _check_range("scene.camera.baseline_m", self.baseline_m, 0.0, 0.1, "must lie in [0, 0.1] m")
+        _check_range(
+            "scene.camera.working_distance_m", self.working_distance_m, 1e-3, 0.6, "must lie in [0.001, 0.6] m"
+        )
+        _check_range("scene.camera.view_angle_deg", self.view_angle_deg, 0.0, 89.0, "must lie in [0, 89]")
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    """``[scene.light]``: the endoscope light at the lens (a spot light along the optical axis)."""
+
+    intensity: Dist = Dist("loguniform", (0.02, 0.06))  # candela (inverse-square falloff)
+    exposure_ev: Dist = Dist("uniform", (-0.5, 0.5))  # stops applied to intensity
+    cone_angle_deg: Dist = Dist("uniform", (45.0, 70.0))  # half-angle of the cone
+    softness: Dist = Dist("uniform", (0.3, 0.8))  # fraction of the cone that falls off
+    offset_m: Dist = Dist("uniform", (0.001, 0.004))  # light beside the lens, along camera +y
+    color_temperature_k: Dist = Dist("uniform", (4500.0, 6500.0))
+    ambient: Dist = Dist.constant(0.0)  # fill light, fraction of white
+
+    def validate(self) -> None:
+        _check_range("scene.light.intensity", self.intensity, 0.0, 1e6, "must be >= 0")
+        _check_range("scene.light.cone_angle_deg", self.cone_angle_deg, 1.0, 89.0, "must lie in [1, 89]")
+        _check_range("scene.light.softness", self.softness, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range("scene.light.color_temperature_k", self.color_temperature_k, 1000.0, 40000.0,
+                     "must lie in [1000, 40000] K")
+        _check_range("scene.light.ambient", self.ambient, 0.0, 1.0, "must lie in [0, 1]")
+
+
+@dataclass(frozen=True)
+class AssetConfig:
+    """``[[scene.assets]]``: one kind of object placed in the scene.
+
+    ``kind`` names a procedural generator (see :mod:`surgical3d.assets`) or ``mesh`` for a user
+    file (OBJ / PLY / STL / GLB / USD) given by ``path`` with its ``units``.
+    """
+
+    kind: str = ""
+    name: str = ""  # instance class name (default: kind)
+    count: Dist = Dist.constant(1.0)  # how many (rounded)
+    scale: Dist = Dist("uniform", (0.9, 1.1))  # relative size
+    path: str = ""  # for kind = "mesh": file, relative to the recipe
+    units: str = "m"  # units of the file: m | cm | mm
+    placement: str = "surface"  # surface: resting on the tissue bed; "near_target": in view
+    albedo: tuple[tuple[float, float], ...] = ()  # linear RGB ranges [[r0,r1],[g0,g1],[b0,b1]]
+    roughness: Dist = Dist("uniform", (0.3, 0.7))
+
+    def validate(self, key: str) -> None:
+        from .assets import GENERATORS  # late: assets imports trimesh
+
+        if self.kind != "mesh" and self.kind not in GENERATORS:
+            raise RecipeError(f"{key}.kind", self.kind, f"unknown asset kind (known: {sorted([*GENERATORS, 'mesh'])})")
+        if self.kind == "mesh" and not self.path:
+            raise RecipeError(f"{key}.path", self.path, "kind = 'mesh' needs a path")
+        if self.units not in UNITS_M:
+            raise RecipeError(f"{key}.units", self.units, f"must be one of {list(UNITS_M)}")
+        if self.placement not in ("surface", "near_target"):
+            raise RecipeError(f"{key}.placement", self.placement, "must be 'surface' or 'near_target'")
+        _check_range(f"{key}.count", self.count, 0.0, 64.0, "must lie in [0, 64]")
+        _check_range(f"{key}.scale", self.scale, 1e-3, 1e3, "must lie in [0.001, 1000]")
+        _check_range(f"{key}.roughness", self.roughness, 0.0, 1.0, "must lie in [0, 1]")
+        if self.albedo:
+            if len(self.albedo) != 3 or any(len(r) != 2 for r in self.albedo):
+                raise RecipeError(f"{key}.albedo", [list(r) for r in self.albedo], "expected [[r0,r1],[g0,g1],[b0,b1]]")
+            for lo, hi in self.albedo:
+                if not 0 <= lo <= hi <= 1:
+                    raise RecipeError(f"{key}.albedo", [list(r) for r in self.albedo],
+                                      "each range needs 0 <= low <= high <= 1")
+
+    @property
+    def class_name(self) -> str:
+        """The instance class this asset's prims belong to."""
+        return self.name or self.kind
+
+
+UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """``[scene]``: the template and what goes into it."""
+
+    template: str = "abdomen"  # scenes/<template>.usda
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    light: LightConfig = field(default_factory=LightConfig)
+    assets: tuple[AssetConfig, ...] = ()
+    effects: EffectsConfig = field(default_factory=lambda: EffectsConfig())
+
+    def validate(self) -> None:
+        from .compose import template_path
+
+        template_path(self.template)  # raises RecipeError naming known templates
+        self.camera.validate()
+        self.light.validate()
+        for i, a in enumerate(self.assets):
+            a.validate(f"scene.assets[{i}]")
+        names = [a.class_name for a in self.assets]
+        if len(set(names)) != len(names):
+            raise RecipeError("scene.assets", names, "asset names must be unique (set name = ...)")
+        self.effects.validate()
+
+
+@dataclass(frozen=True)
+class EffectsConfig:
+    """``[scene.effects]``: endoscope artefacts applied to RGB only (never to depth)."""
+
+    vignetting: Dist = Dist("uniform", (0.2, 0.5))  # edge darkening, 0 = none
+    noise_std: Dist = Dist("uniform", (0.0, 0.01))  # Gaussian sensor noise, fraction of 255
+
+    def validate(self) -> None:
+        _check_range("scene.effects.vignetting", self.vignetting, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range("scene.effects.noise_std", self.noise_std, 0.0, 0.5, "must lie in [0, 0.5]")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A whole recipe. ``text`` is the TOML it came from (stored in the manifest)."""
+
+    render: RenderConfig = field(default_factory=RenderConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    text: str = ""
+    path: str = ""
+
+    @property
+    def sha256(self) -> str:
+        """Identity of the dataset this recipe makes: hash of its canonical resolved form."""
+        return hashlib.sha256(canonical_repr(self).encode()).hexdigest()
+
+    def asset_dir(self) -> Path:
+        """Folder that relative asset paths are resolved against."""
+        return Path(self.path).parent if self.path else Path.cwd()
+
+
+def canonical_repr(recipe: Recipe) -> str:
+    """A stable text of every resolved field (not the comments or layout of the TOML)."""
+
+    def conv(obj: Any) -> Any:
+        if dataclasses.is_dataclass(obj):
+            return {f.name: conv(getattr(obj, f.name)) for f in dataclasses.fields(obj)
+                    if not isinstance(obj, Recipe) or f.name not in ("text", "path")}
+        if isinstance(obj, dict):
+            return {k: conv(v) for k, v in sorted(obj.items())}
+        if isinstance(obj, tuple | list):
+            return [conv(v) for v in obj]
+        return obj
+
+    import json
+
+    return json.dumps(conv(recipe), sort_keys=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Strict loading of dataclasses from TOML tables.
+
+
+def _build(cls: type, data: Any, key: str) -> Any:
+    if not isinstance(data, dict):
+        raise RecipeError(key or "<root>", data, "expected a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if cls is not Recipe or f.name not in ("text", "path")}
+    kwargs: dict[str, Any] = {}
+    for k, v in data.items():
+        sub = f"{key}.{k}" if key else k
+        if k not in names:
+            raise RecipeError(sub, v, f"unknown key (known: {sorted(names)})")
+        kwargs[k] = _convert(hints[k], v, sub)
+    return cls(**kwargs)
+
+
+def _convert(tp: Any, v: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is Dist:
+        return _parse_dist(key, v)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, v, key)
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise RecipeError(key, v, "expected true or false")
+        return v
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise RecipeError(key, v, "expected an integer")
+        return v
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise RecipeError(key, v, "expected a number")
+        return float(v)
+    if tp is str:
+        if not isinstance(v, str):
+            raise RecipeError(key, v, "expected a string")
+        return v
+    if origin is dict:
+        if not isinstance(v, dict):
+            raise RecipeError(key, v, "expected a table")
+        _, vt = typing.get_args(tp)
+        return {k: _convert(vt, x, f"{key}.{k}") for k, x in v.items()}
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(v, list):
+            raise RecipeError(key, v, "expected a list")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
+        if len(v) != len(args):
+            raise RecipeError(key, v, f"expected a list of {len(args)}")
+        return tuple(_convert(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v, strict=True)))
+    if origin in (typing.Union, types.UnionType):
+        raise AssertionError(f"union fields unsupported: {key}")
+    raise AssertionError(f"unsupported field type {tp!r} at {key}")
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``--set render.width=640`` → (["render", "width"], 640). Values are parsed as TOML."""
+    if "=" not in item:
+        raise RecipeError(item, item, "an override must look like key=value")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()  # a bare word is a string
+    return key.split("."), value
+
+
+def _apply_overrides(data: dict[str, Any], overrides: list[str]) -> None:
+    for item in overrides:
+        parts, value = parse_override(item)
+        node = data
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise RecipeError(".".join(parts), value, f"{p} is not a table")
+        node[parts[-1]] = value
+
+
+def load_recipe(path: str | Path, overrides: list[str] | None = None) -> Recipe:
+    """Read, type-check and validate a recipe TOML file (plus ``key=value`` overrides)."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise RecipeError("<file>", str(path), f"cannot read recipe: {err.strerror}", path) from err
+    return loads_recipe(text, path=path, overrides=overrides)
+
+
+def loads_recipe(text: str, path: str | Path = "<string>", overrides: list[str] | None = None) -> Recipe:
+    """Parse a recipe from TOML text; errors name ``path``."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise RecipeError("<toml>", str(err), "not valid TOML", path) from err
+    try:
+        _apply_overrides(data, overrides or [])
+        recipe = _build(Recipe, data, "")
+        recipe.render.validate()
+        recipe.scene.validate()
+    except RecipeError as err:
+        raise err.with_path(path) from None
+    if overrides:
+        text = text.rstrip("\n") + "\n\n# overrides\n" + "".join(f"# --set {o}\n" for o in overrides)
+    recipe = dataclasses.replace(recipe, text=text, path=str(path))
+    _check_asset_files(recipe)
+    return recipe
+
+
+def _check_asset_files(recipe: Recipe) -> None:
+    """Read every user mesh now, so a missing or broken file fails before anything is written."""
+    from .assets import load_mesh
+
+    for a in recipe.scene.assets:
+        if a.kind == "mesh":
+            p = Path(a.path)
+            load_mesh(p if p.is_absolute() else recipe.asset_dir() / p, UNITS_M[a.units], (0.5, 0.5, 0.5), 0.5)

@@ -1,0 +1,41 @@
+"""Shared fixtures: one offscreen renderer per test session per size."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def renderer_factory():
+    """One renderer for the whole session (pyrender's EGL teardown ends the shared display)."""
+    from surgical3d.render import StageRenderer
+
+    holder: list[StageRenderer] = []
+
+    def get(W: int, H: int) -> StageRenderer:
+        if not holder:
+            holder.append(StageRenderer(W, H, backend=os.environ.get("SURGICAL3D_TEST_BACKEND", "auto")))
+        return holder[0]
+
+    yield get
+    for r in holder:
+        r.close()
+
+
+@pytest.fixture
+def render_sample(renderer_factory, tmp_path):
+    """Render a Sample (from helpers.make_sample) through a real USD stage; returns (stage, eyes)."""
+    from surgical3d.compose import build_stage
+
+    def run(sample):
+        stage = build_stage(sample, tmp_path / "tex")
+        return stage, renderer_factory(sample.width, sample.height).render_stage(stage)
+
+    return run
