@@ -1,0 +1,1 @@
+"""Finetuning of the geometry transformer: losses, and (later) the training loop."""

@@ -1,0 +1,286 @@
+"""Checkpoints: official .pth layout round trips, aliases, dec_blocks2, plain and safetensors."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from surgical3d.errors import CheckpointError
+from surgical3d.model import (
+    GeometryTransformer,
+    build,
+    format_model_string,
+    load_checkpoint,
+    preset_config,
+    save_checkpoint,
+)
+
+
+class NotAllowListed:
+    """A pickled object outside torch's weights-only allow-list."""
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors gain nothing from intra-op threads, and on a busy 2-core machine the
+    OpenMP spin-waits made this module several times slower; restore the setting after."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def make_views(batch: int = 1) -> tuple[dict, dict]:
+    gen = torch.Generator().manual_seed(11)
+    shape = torch.tensor([[48, 64]] * batch)
+    v1 = {"img": torch.rand(batch, 3, 48, 64, generator=gen) * 2 - 1, "true_shape": shape}
+    v2 = {"img": torch.rand(batch, 3, 48, 64, generator=gen) * 2 - 1, "true_shape": shape}
+    return v1, v2
+
+
+def outputs(model: GeometryTransformer) -> dict[str, torch.Tensor]:
+    with torch.inference_mode():
+        res1, res2 = model.eval()(*make_views())
+    return {f"1.{k}": v for k, v in res1.items()} | {f"2.{k}": v for k, v in res2.items()}
+
+
+def assert_same_outputs(a: GeometryTransformer, b: GeometryTransformer) -> None:
+    out_a, out_b = outputs(a), outputs(b)
+    assert out_a.keys() == out_b.keys()
+    for key in out_a:
+        assert torch.equal(out_a[key], out_b[key]), key
+
+
+@pytest.fixture(scope="module")
+def tiny() -> GeometryTransformer:
+    torch.manual_seed(0)
+    model = build("tiny")
+    # Make the two decoders differ, so a loader that copied dec_blocks over them would show.
+    with torch.no_grad():
+        for p in model.dec_blocks2.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+    return model.eval()
+
+
+def official_dict(model: GeometryTransformer) -> dict:
+    state = dict(model.state_dict())
+    return {"model": state, "args": argparse.Namespace(model=format_model_string(model.config))}
+
+
+def test_save_load_round_trip_is_exact(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    path = save_checkpoint(tiny, tmp_path / "ckpt.pth", args={"lr": 1e-4}, extra={"epoch": 3})
+    loaded = load_checkpoint(path)
+    assert loaded.config == tiny.config and loaded.config_source == "args.model"
+    assert loaded.missing_keys == () and loaded.unexpected_keys == ()
+    assert loaded.args is not None and loaded.args.lr == 1e-4
+    assert not loaded.model.training
+    assert_same_outputs(tiny, loaded.model)
+    for key, value in tiny.state_dict().items():
+        assert torch.equal(value, loaded.model.state_dict()[key]), key
+
+
+def test_saved_file_has_the_official_layout(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    path = save_checkpoint(tiny, tmp_path / "ckpt.pth", extra={"epoch": 7})
+    raw = torch.load(path, map_location="cpu", weights_only=False)  # what official code does
+    assert set(raw) == {"model", "args", "epoch"}
+    assert isinstance(raw["args"], argparse.Namespace)
+    assert raw["args"].model == format_model_string(tiny.config)
+    assert raw["args"].model.startswith("AsymmetricMASt3R(pos_embed='RoPE100', ")
+    state = raw["model"]
+    assert list(state) == list(tiny.state_dict())
+    a = state["downstream_head2.dpt.scratch.layer_rn.1.weight"]
+    b = state["downstream_head2.dpt.scratch.layer2_rn.weight"]
+    assert a.untyped_storage().data_ptr() == b.untyped_storage().data_ptr()
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+@pytest.mark.parametrize("alias", [r"\.scratch\.layer_rn\.\d\.", r"\.scratch\.layer\d_rn\."])
+def test_aliases_removed_load_the_same(
+    tiny: GeometryTransformer, tmp_path: Path, alias: str
+) -> None:
+    ckpt = official_dict(tiny)
+    ckpt["model"] = {k: v for k, v in ckpt["model"].items() if not re.search(alias, k)}
+    assert len(ckpt["model"]) == len(tiny.state_dict()) - 8
+    torch.save(ckpt, tmp_path / "no_alias.pth")
+    loaded = load_checkpoint(tmp_path / "no_alias.pth")
+    assert loaded.missing_keys == () and loaded.unexpected_keys == ()
+    assert_same_outputs(tiny, loaded.model)
+
+
+def test_croco_act_postprocess_aliases_are_merged(
+    tiny: GeometryTransformer, tmp_path: Path
+) -> None:
+    ckpt = official_dict(tiny)
+    ckpt["model"] = {
+        re.sub(
+            r"\.dpt\.act_postprocess\.(\d)\.", lambda m: f".dpt.act_{int(m[1]) + 1}_postprocess.", k
+        ): v
+        for k, v in ckpt["model"].items()
+    }
+    torch.save(ckpt, tmp_path / "croco.pth")
+    loaded = load_checkpoint(tmp_path / "croco.pth")
+    assert loaded.missing_keys == () and loaded.unexpected_keys == ()
+    assert_same_outputs(tiny, loaded.model)
+
+
+def test_missing_dec_blocks2_is_copied_from_dec_blocks(
+    tiny: GeometryTransformer, tmp_path: Path
+) -> None:
+    ckpt = official_dict(tiny)
+    ckpt["model"] = {k: v for k, v in ckpt["model"].items() if not k.startswith("dec_blocks2.")}
+    torch.save(ckpt, tmp_path / "croco_init.pth")
+    loaded = load_checkpoint(tmp_path / "croco_init.pth")
+    assert loaded.missing_keys == ()
+    reference = build("tiny")
+    reference.load_state_dict(tiny.state_dict())
+    reference.dec_blocks2.load_state_dict(tiny.dec_blocks.state_dict())
+    assert_same_outputs(reference, loaded.model)
+    blocks, blocks2 = loaded.model.dec_blocks, loaded.model.dec_blocks2
+    for a, b in zip(blocks.parameters(), blocks2.parameters(), strict=True):
+        assert torch.equal(a, b) and a.data_ptr() != b.data_ptr()  # copies, not shared
+
+
+def test_plain_state_dict_infers_the_preset(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    torch.save(tiny.state_dict(), tmp_path / "plain.pth")
+    loaded = load_checkpoint(tmp_path / "plain.pth")
+    assert loaded.config_source == "state-dict shapes"
+    assert loaded.config == preset_config("tiny")
+    assert_same_outputs(tiny, loaded.model)
+
+
+def test_plain_state_dict_of_a_dust3r_model(tmp_path: Path) -> None:
+    torch.manual_seed(1)
+    # Widths that are multiples of 64, so heads follow from the official head dim 64.
+    model = build(
+        "tiny",
+        arch="AsymmetricCroCo3DStereo",
+        head_type="dpt",
+        output_mode="pts3d",
+        enc_embed_dim=128,
+        dec_embed_dim=64,
+        dec_num_heads=1,
+    ).eval()
+    torch.save({"module." + k: v for k, v in model.state_dict().items()}, tmp_path / "ddp.pth")
+    loaded = load_checkpoint(tmp_path / "ddp.pth")
+    assert loaded.config.arch == "AsymmetricCroCo3DStereo" and loaded.config.head_type == "dpt"
+    assert (loaded.config.enc_num_heads, loaded.config.dec_num_heads) == (2, 1)
+    assert_same_outputs(model, loaded.model)
+
+
+def test_safetensors_round_trip(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    pytest.importorskip("safetensors")
+    path = save_checkpoint(tiny, tmp_path / "model.safetensors")
+    loaded = load_checkpoint(path)
+    assert loaded.config_source == "safetensors metadata" and loaded.config == tiny.config
+    assert loaded.missing_keys == () and loaded.unexpected_keys == ()
+    assert_same_outputs(tiny, loaded.model)
+
+
+def test_safetensors_without_metadata(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    st = pytest.importorskip("safetensors.torch")
+    tensors = {
+        k: v.contiguous()
+        for k, v in tiny.state_dict().items()
+        if not re.search(r"\.layer\d_rn\.", k)  # like an HF export that kept one alias
+    }
+    st.save_file(tensors, str(tmp_path / "export.bin"))  # no suffix: sniffed from the bytes
+    loaded = load_checkpoint(tmp_path / "export.bin")
+    assert loaded.config_source == "state-dict shapes"
+    assert_same_outputs(tiny, loaded.model)
+
+
+def test_missing_and_unexpected_keys_are_reported(
+    tiny: GeometryTransformer, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    ckpt = official_dict(tiny)
+    del ckpt["model"]["enc_norm.bias"]
+    ckpt["model"]["extra_head.weight"] = torch.zeros(3)
+    path = tmp_path / "partial.pth"
+    torch.save(ckpt, path)
+    with caplog.at_level(logging.WARNING, logger="surgical3d.model.checkpoint"):
+        loaded = load_checkpoint(path)
+    assert loaded.missing_keys == ("enc_norm.bias",)
+    assert loaded.unexpected_keys == ("extra_head.weight",)
+    assert "1 missing keys" in caplog.text and "1 unexpected keys" in caplog.text
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path, strict=True)
+    assert str(info.value) == (
+        f"{path}: missing keys ['enc_norm.bias'], unexpected keys ['extra_head.weight']"
+    )
+
+
+def test_missing_file_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.pth"
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    assert str(info.value) == f"{path}: no such checkpoint file"
+
+
+def test_unreadable_file_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "garbage.pth"
+    path.write_bytes(b"this is not a checkpoint at all")
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    assert str(info.value).startswith(f"{path}: not a readable torch checkpoint (")
+    assert info.value.path == str(path)
+
+
+def test_untrusted_pickle_needs_weights_only_false(
+    tiny: GeometryTransformer, tmp_path: Path
+) -> None:
+    ckpt = official_dict(tiny) | {"scaler": NotAllowListed()}
+    path = tmp_path / "pickled.pth"
+    torch.save(ckpt, path)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: holds objects outside the weights-only allow-list (")
+    assert message.endswith("; if you trust this file, load it with weights_only=False")
+    assert_same_outputs(tiny, load_checkpoint(path, weights_only=False).model)
+
+
+def test_bad_args_model_is_never_evaluated(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    ckpt = official_dict(tiny)
+    ckpt["args"].model = "__import__('os').system('touch pwned')"
+    path = tmp_path / "evil.pth"
+    torch.save(ckpt, path)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    assert str(info.value).startswith(f"{path}: args.model: args.model = ")
+    assert not Path("pwned").exists()
+
+
+def test_shape_mismatch_names_keys(tiny: GeometryTransformer, tmp_path: Path) -> None:
+    ckpt = official_dict(tiny)
+    ckpt["args"].model = format_model_string(tiny.config.replace(dec_embed_dim=96))
+    path = tmp_path / "mismatch.pth"
+    torch.save(ckpt, path)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    assert str(info.value).startswith(
+        f"{path}: shapes do not fit AsymmetricMASt3R: "
+        "mask_token: file [1, 1, 48] vs model [1, 1, 96]"
+    )
+
+
+def test_no_state_dict(tmp_path: Path) -> None:
+    path = tmp_path / "other.pth"
+    torch.save({"epoch": 1, "note": "x"}, path)
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint(path)
+    assert str(info.value) == f"{path}: holds no state dict (found ['epoch', 'note'])"
+
+
+def test_given_config_wins(tmp_path: Path) -> None:
+    torch.manual_seed(2)
+    model = build("tiny").eval()
+    torch.save(model.state_dict(), tmp_path / "w.pth")
+    loaded = load_checkpoint(tmp_path / "w.pth", config=model.config)
+    assert loaded.config_source == "given"
+    assert all(p.device.type == "cpu" for p in loaded.model.parameters())
+    assert_same_outputs(model, loaded.model)
