@@ -14,6 +14,7 @@ Exactness (measured on Mesa llvmpipe, pyrender 0.1.45):
 
 from __future__ import annotations
 
+import atexit
 import ctypes.util
 import logging
 import os
@@ -293,22 +294,46 @@ def stage_to_scene(stage):
     return scene, nodes_seg
 
 
+_SHARED: dict[str, Any] = {}
+
+
+def _shared_offscreen(width: int, height: int):
+    """The process's one pyrender OffscreenRenderer, resized as needed. pyrender's EGL teardown
+    terminates the display every context shares, so a second renderer deleted would break the
+    first; one per process, freed at exit, avoids that."""
+    pyrender = _pyrender()
+    r = _SHARED.get("renderer")
+    if r is None:
+        r = pyrender.OffscreenRenderer(width, height)
+        _SHARED["renderer"] = r
+        atexit.register(_free_shared)
+    elif (r.viewport_width, r.viewport_height) != (width, height):
+        r.viewport_width, r.viewport_height = width, height
+    return r
+
+
+def _free_shared() -> None:
+    r = _SHARED.pop("renderer", None)
+    if r is not None:
+        try:
+            r.delete()
+        except Exception:  # the GL library may already be unloading at interpreter exit
+            log.debug("offscreen renderer teardown failed", exc_info=True)
+
+
 class StageRenderer:
-    """Renders stages, reusing one offscreen GL context (resized to each stage's products).
-    Keep one per process: closing a second EGL renderer would end the first one's display."""
+    """Renders stages into the process's shared offscreen GL context (resized to each stage's
+    render products). Cheap to create; ``close`` is kept for symmetry and frees nothing."""
 
     def __init__(self, width: int, height: int, backend: str = "auto"):
         select_backend(backend)
-        pyrender = _pyrender()
+        self._pyrender = _pyrender()
         self.width, self.height = width, height
-        self._pyrender = pyrender
-        self._r = pyrender.OffscreenRenderer(width, height)
+        self._r = _shared_offscreen(width, height)
 
     def close(self) -> None:
-        """Free the GL context."""
-        if self._r is not None:
-            self._r.delete()
-            self._r = None
+        """Release this handle (the shared context lives until the process exits)."""
+        self._r = None
 
     def __enter__(self) -> StageRenderer:
         return self
@@ -330,10 +355,10 @@ class StageRenderer:
 
         pyrender = self._pyrender
         W, H = cam["width"], cam["height"]
+        if self._r is None:
+            raise RendererError("this StageRenderer was closed")
         if (W, H) != (self.width, self.height):
-            # One GL context per process: pyrender's EGL teardown terminates the shared display,
-            # so a second renderer would break the first. Resize instead.
-            self._r.viewport_width, self._r.viewport_height = W, H
+            self._r = _shared_offscreen(W, H)
             self.width, self.height = W, H
         K = cam["K"]
         camera = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5,

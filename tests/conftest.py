@@ -14,19 +14,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="session")
 def renderer_factory():
-    """One renderer for the whole session (pyrender's EGL teardown ends the shared display)."""
+    """A renderer of the given size (all share the process's one GL context)."""
     from surgical3d.render import StageRenderer
 
-    holder: list[StageRenderer] = []
-
     def get(W: int, H: int) -> StageRenderer:
-        if not holder:
-            holder.append(StageRenderer(W, H, backend=os.environ.get("SURGICAL3D_TEST_BACKEND", "auto")))
-        return holder[0]
+        return StageRenderer(W, H, backend=os.environ.get("SURGICAL3D_TEST_BACKEND", "auto"))
 
-    yield get
-    for r in holder:
-        r.close()
+    return get
 
 
 @pytest.fixture
