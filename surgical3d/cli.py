@@ -92,6 +92,8 @@ def render(
     set_: Annotated[list[str] | None, typer.Option("--set", help="Recipe override key=value (repeatable).")] = None,
     keep_usd: Annotated[bool, typer.Option(help="Keep each sample's USD stage under DIR/usd.")] = False,
     overwrite: Annotated[bool, typer.Option(help="Delete this directory's dataset first.")] = False,
+    executor: Annotated[str, typer.Option(help="local (processes) or ray (one task per shard).")] = "local",
+    address: Annotated[str | None, typer.Option(help="Ray cluster: auto or HOST:PORT (default: start one).")] = None,
     debug: Debug = False,
     quiet: Quiet = False,
 ) -> None:
@@ -109,11 +111,21 @@ def render(
         bar = _Progress("render")
         try:
             res = render_dataset(rec, out, workers=workers, shard=sh, overwrite=overwrite, keep_usd=keep_usd,
-                                 progress=bar)
+                                 executor=executor, address=address, progress=bar)
         finally:
             bar.close()
         done = "dataset complete" if res["finalized"] else "other shards still missing"
         typer.echo(f"{out}: {res['rendered']} shards rendered, {res['skipped']} already there; {done}", err=True)
+
+
+@app.command()
+def finalize(root: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
+    """Write the manifest, card and preview once all shards exist (array jobs do it themselves)."""
+    from .pipeline import finalize_dir
+
+    with _user_errors():
+        manifest = finalize_dir(root)
+    typer.echo(f"{root}: {manifest['num_rows']} pairs in {len(manifest['shards'])} shards")
 
 
 @app.command()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import socket
 from pathlib import Path
 from typing import Any
 
@@ -163,6 +164,13 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def temp_path(path: Path) -> Path:
+    """Where ``path`` is written before its rename: ``.NAME.HOST.PID.tmp`` beside it, so a run
+    on another node of a shared filesystem never mistakes a live temporary for a stale one."""
+    host = socket.gethostname().replace(".", "_") or "host"
+    return path.with_name(f".{path.name}.{host}.{os.getpid()}.tmp")
+
+
 def write_shard(rows: list[dict[str, Any]], path: str | Path, row_group_size: int = 4) -> dict[str, Any]:
     """Write ``rows`` (dicts keyed by column) to ``path`` atomically; returns the manifest entry
     {file, rows, bytes, sha256}. Deterministic: the same rows give the same bytes."""
@@ -173,7 +181,7 @@ def write_shard(rows: list[dict[str, Any]], path: str | Path, row_group_size: in
     if missing:
         raise ShardError(path, f"rows lack required columns {missing}")
     table = pa.Table.from_pylist([{n: r.get(n) for n in sch.names} for r in rows], schema=sch)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = temp_path(path)
     try:
         pq.write_table(table, tmp, row_group_size=row_group_size, compression="zstd",
                        use_dictionary=["sample_id", "source", "scene_id", "recipe_sha256", "labeler",

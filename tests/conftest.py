@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from pathlib import Path
 
@@ -10,6 +11,27 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 ROOT = Path(__file__).resolve().parents[1]
+QUICKSTART = ROOT / "recipes" / "quickstart.toml"
+
+
+def cli(*args: str, cwd: Path = ROOT, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``surgical3d ARGS`` in a fresh process, as a user would."""
+    return subprocess.run([sys.executable, "-m", "surgical3d.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def shard_bytes(root: Path) -> dict[str, bytes]:
+    """File name → bytes of every shard of a dataset directory."""
+    return {p.name: p.read_bytes() for p in sorted((root / "data").glob("*.parquet"))}
+
+
+@pytest.fixture(scope="session")
+def quickstart(tmp_path_factory) -> Path:
+    """The README's quickstart command, run as a user would (one worker)."""
+    out = tmp_path_factory.mktemp("qs") / "quickstart"
+    res = cli("render", "--recipe", str(QUICKSTART), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    return out
 
 
 @pytest.fixture(scope="session")

@@ -14,30 +14,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import ROOT
+from conftest import QUICKSTART, ROOT
+from conftest import cli as _cli
+from conftest import shard_bytes as _shard_bytes
 from typer.testing import CliRunner
 
 from surgical3d.cli import app
-
-QUICKSTART = ROOT / "recipes" / "quickstart.toml"
-
-
-def _cli(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "surgical3d.cli", *args], cwd=cwd, capture_output=True, text=True,
-                          timeout=600)
-
-
-def _shard_bytes(root: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted((root / "data").glob("*.parquet"))}
-
-
-@pytest.fixture(scope="session")
-def quickstart(tmp_path_factory) -> Path:
-    """The README's quickstart command, run as a user would (one worker)."""
-    out = tmp_path_factory.mktemp("qs") / "quickstart"
-    res = _cli("render", "--recipe", str(QUICKSTART), "--out", str(out))
-    assert res.returncode == 0, res.stderr
-    return out
 
 
 def test_quickstart_writes_a_complete_valid_dataset(quickstart):

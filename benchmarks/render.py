@@ -1,0 +1,132 @@
+"""Render throughput: the whole pipeline against bare pyrender calls on the same frames.
+
+For the quickstart scene at 640x480, 1280x720 and 1920x1080 it prints stereo pairs/s of
+``render_dataset`` with 1 and 2 workers, and the ratio of the 1-worker pipeline time to the
+bare pyrender render calls for the same frames (scenes built beforehand, untimed):
+- ``bare1``: one default pyrender pass per eye (RGB + its MSAA depth, what a plain pyrender
+  user gets);
+- ``bare2``: our two passes per eye (antialiased RGB + the single-sample SEG pass that gives
+  exact depth and instance ids).
+Each configuration runs in its own process (the OpenGL platform is fixed per process).
+
+    python benchmarks/render.py [--samples 8] [--backends egl,osmesa] [--sizes 640x480,...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _recipe(size: str, samples: int, recipe: str):
+    from surgical3d.recipe import load_recipe
+
+    w, h = size.split("x")
+    return load_recipe(ROOT / recipe, overrides=[f"render.width={w}", f"render.height={h}",
+                                                 f"render.num_samples={samples}", "render.samples_per_shard=2"])
+
+
+def inner(args: argparse.Namespace) -> None:
+    """One measurement in this process; prints one JSON line."""
+    os.environ["PYOPENGL_PLATFORM"] = args.backend
+    from surgical3d.compose import build_stage, draw_sample
+    from surgical3d.pipeline import render_dataset
+    from surgical3d.render import StageRenderer, _pyrender, select_backend, stage_to_scene
+    from surgical3d.stereo_rig import CV_TO_GL
+
+    select_backend(args.backend)
+    recipe = _recipe(args.size, args.samples, args.recipe)
+    result: dict[str, float | str | int] = {"size": args.size, "backend": args.backend, "samples": args.samples}
+    if args.workers:
+        with tempfile.TemporaryDirectory() as tmp:
+            t = time.perf_counter()
+            render_dataset(recipe, Path(tmp) / "ds", workers=args.workers)
+            result[f"pipeline_w{args.workers}_s"] = time.perf_counter() - t
+        print(json.dumps(result))
+        return
+    pyrender = _pyrender()
+    W, H = recipe.render.width, recipe.render.height
+    r = StageRenderer(W, H)
+    gl = r._r
+    scenes = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.samples):
+            stage = build_stage(draw_sample(recipe, i), Path(tmp))
+            from surgical3d.compose import stage_cameras
+
+            scene, seg = stage_to_scene(stage)
+            cams = stage_cameras(stage)
+            scenes.append((scene, seg, cams))
+    # Warm-up: the first render compiles shaders and uploads buffers.
+    for scene, seg, cams in scenes[:1]:
+        for cam in cams.values():
+            node = scene.add(pyrender.IntrinsicsCamera(cam["K"][0, 0], cam["K"][1, 1], cam["K"][0, 2] + 0.5,
+                                                       cam["K"][1, 2] + 0.5, znear=cam["znear"], zfar=cam["zfar"]),
+                             pose=cam["cam2world"] @ CV_TO_GL)
+            gl.render(scene)
+            scene.remove_node(node)
+    for passes in (1, 2):
+        total = 0.0
+        for scene, seg, cams in scenes:
+            for cam in cams.values():
+                K = cam["K"]
+                node = scene.add(pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5,
+                                                           znear=cam["znear"], zfar=cam["zfar"]),
+                                 pose=cam["cam2world"] @ CV_TO_GL)
+                t = time.perf_counter()
+                gl.render(scene)
+                if passes == 2:
+                    gl.render(scene, pyrender.RenderFlags.SEG, seg)
+                total += time.perf_counter() - t
+                scene.remove_node(node)
+        result[f"bare{passes}_s"] = total
+    print(json.dumps(result))
+
+
+def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str) -> dict:
+    cmd = [sys.executable, __file__, "--inner", "--size", size, "--backend", backend, "--samples",
+           str(args.samples), "--workers", str(workers), "--recipe", recipe]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if res.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--samples", type=int, default=8, help="stereo pairs per measurement")
+    p.add_argument("--sizes", default="640x480,1280x720,1920x1080")
+    p.add_argument("--backends", default="egl,osmesa")
+    p.add_argument("--recipe", default="recipes/quickstart.toml")
+    p.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--size", help=argparse.SUPPRESS)
+    p.add_argument("--backend", help=argparse.SUPPRESS)
+    p.add_argument("--workers", type=int, default=0, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.inner:
+        inner(args)
+        return
+    print(f"recipe {args.recipe}, {args.samples} stereo pairs per measurement, {os.cpu_count()} CPUs")
+    print(f"{'size':>10} {'backend':>7} {'w1 pairs/s':>10} {'w2 pairs/s':>10} {'bare1 pairs/s':>13} "
+          f"{'bare2 pairs/s':>13} {'w1/bare1':>8} {'w1/bare2':>8}")
+    for size in args.sizes.split(","):
+        for backend in args.backends.split(","):
+            bare = _run(args, size, backend, 0, args.recipe)
+            w1 = _run(args, size, backend, 1, args.recipe)["pipeline_w1_s"]
+            w2 = _run(args, size, backend, 2, args.recipe)["pipeline_w2_s"]
+            n = args.samples
+            print(f"{size:>10} {backend:>7} {n / w1:10.2f} {n / w2:10.2f} {n / bare['bare1_s']:13.2f} "
+                  f"{n / bare['bare2_s']:13.2f} {w1 / bare['bare1_s']:8.2f} {w1 / bare['bare2_s']:8.2f}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
