@@ -119,6 +119,52 @@ def render(
 
 
 @app.command()
+def finetune(
+    data: Annotated[list[Path], typer.Option("--data", help="Dataset directory (repeatable).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run directory (checkpoints, metrics.csv).")],
+    weight: Annotated[list[float] | None, typer.Option("--weight", help="Mixing weight per --data.")] = None,
+    preset: Annotated[str, typer.Option(help="tiny | dust3r-vitl-512-dpt | mast3r-vitl-512.")] = "tiny",
+    init: Annotated[Path | None, typer.Option(help="Checkpoint to start from (.pth / .safetensors).")] = None,
+    resolution: Annotated[str, typer.Option(help="Training crop WxH (multiples of 16).")] = "64x48",
+    steps: Annotated[int, typer.Option(help="Optimizer steps.")] = 100,
+    batch_size: Annotated[int, typer.Option(help="Pairs per batch.")] = 4,
+    accum_steps: Annotated[int, typer.Option(help="Batches per optimizer step.")] = 1,
+    lr: Annotated[float, typer.Option(help="Peak learning rate.")] = 1e-4,
+    warmup_steps: Annotated[int, typer.Option(help="Linear warm-up steps.")] = 10,
+    freeze: Annotated[str, typer.Option(help="none | encoder.")] = "none",
+    eval_every: Annotated[int, typer.Option(help="Steps between held-out evaluations.")] = 50,
+    checkpoint_every: Annotated[int, typer.Option(help="Steps between checkpoints.")] = 50,
+    workers: Annotated[int, typer.Option(help="DataLoader workers.")] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of data order and init.")] = 0,
+    device: Annotated[str, typer.Option(help="auto | cpu | cuda.")] = "auto",
+    amp: Annotated[str, typer.Option(help="auto (bf16 on CUDA) | bf16 | none.")] = "auto",
+    debug: Debug = False,
+    quiet: Quiet = False,
+) -> None:
+    """Finetune the geometry transformer with ConfLoss(Regr3D) on surgical3d shards (resumes)."""
+    _set_flags(debug, quiet)
+    from .errors import RecipeError
+    from .train.trainer import FinetuneConfig
+    from .train.trainer import finetune as run_finetune
+
+    with _user_errors():
+        try:
+            w, h = (int(x) for x in resolution.lower().split("x"))
+        except ValueError:
+            raise RecipeError("--resolution", resolution, "expected WxH, e.g. 512x384") from None
+        if w % 16 or h % 16:
+            raise RecipeError("--resolution", resolution, "width and height must be positive multiples of 16")
+        cfg = FinetuneConfig(data=[str(d) for d in data], out=str(out), weights=list(weight) if weight else None,
+                             preset=preset, init=str(init) if init else None, resolution=(w, h), steps=steps,
+                             batch_size=batch_size, accum_steps=accum_steps, lr=lr, warmup_steps=warmup_steps,
+                             freeze=freeze, eval_every=eval_every, checkpoint_every=checkpoint_every,
+                             num_workers=workers, seed=seed, device=device, amp=amp)
+        res = run_finetune(cfg, show_progress=not _STATE["quiet"])
+    after = res.get("after", {})
+    typer.echo(f"{out}: {steps} steps; held-out " + ", ".join(f"{k} {v:.4g}" for k, v in after.items()), err=True)
+
+
+@app.command()
 def finalize(root: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
     """Write the manifest, card and preview once all shards exist (array jobs do it themselves)."""
     from .pipeline import finalize_dir
