@@ -1,26 +1,35 @@
 """Endoscope artefacts on RGB only (never on depth, instances or cameras).
 
-Each effect takes the image and its drawn parameters; the per-eye noise comes from the
-sample's recorded ``noise_seed`` so a sample's pixels depend only on (recipe, index).
+``apply_effects(rgb, K, params, eye)`` applies, in the order light meets the sensor: defocus,
+motion blur, specular bloom, smoke, vignetting, sensor noise and compression. Every value comes
+from the sample's ``effects`` record (missing keys mean "off"); the per-eye noise comes from its
+``noise_seed`` and the smoke pattern from its ``smoke_seed``, so a sample's pixels depend only
+on (recipe, index). Blood is not here: it is a stain in the tissue textures (see
+:mod:`surgical3d.assets.textures`), so both eyes see it on the surface.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
+SMOKE_RGB = np.array([205.0, 200.0, 195.0], np.float32)
 
-def vignette(rgb: np.ndarray, K: np.ndarray, strength: float) -> np.ndarray:
-    """Darken towards the image corners about the principal point: the gain falls from 1 at
-    (cx, cy) to ``1 - strength`` at the farthest corner (a cos^4-like radial profile)."""
+
+def vignette(rgb: np.ndarray, K: np.ndarray, strength: float, offset_y: float = 0.0) -> np.ndarray:
+    """Darken towards the image corners about the principal point (moved by ``offset_y`` × H,
+    a 30° scope's off-centre spot): the gain falls from 1 at the centre to ``1 - strength`` at
+    the farthest corner (a cos^4-like radial profile)."""
     if strength <= 0:
         return rgb
     H, W = rgb.shape[:2]
     u = (np.arange(W) - K[0, 2]) / K[0, 0]
-    v = (np.arange(H) - K[1, 2]) / K[1, 1]
+    v = (np.arange(H) - K[1, 2] - offset_y * H) / K[1, 1]
     r2 = v[:, None] ** 2 + u[None, :] ** 2
     falloff = 1.0 / (1.0 + r2) ** 2  # cos^4 of the ray angle
     corner = falloff.min()
-    gain = 1.0 - strength * (1.0 - falloff) / max(1.0 - corner, 1e-9)
+    gain = (1.0 - strength * (1.0 - falloff) / max(1.0 - corner, 1e-9)).astype(np.float32)
     return np.clip(rgb.astype(np.float32) * gain[..., None], 0, 255)
 
 
@@ -28,12 +37,96 @@ def sensor_noise(rgb: np.ndarray, std: float, rng: np.random.Generator) -> np.nd
     """Additive Gaussian noise of ``std`` × 255."""
     if std <= 0:
         return rgb
-    return np.clip(rgb.astype(np.float32) + rng.normal(0.0, std * 255.0, rgb.shape).astype(np.float32), 0, 255)
+    noise = rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(std * 255.0)
+    return np.clip(rgb.astype(np.float32) + noise, 0, 255)
+
+
+def motion_blur(rgb: np.ndarray, length_px: float, angle_deg: float) -> np.ndarray:
+    """A linear blur ``length_px`` long at ``angle_deg`` (the scope moving during exposure)."""
+    if length_px < 1:
+        return rgb
+    import cv2
+
+    n = math.ceil(length_px) | 1
+    k = np.zeros((n, n), np.float32)
+    c = n // 2
+    d = np.array([math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))])
+    for t in np.linspace(-length_px / 2, length_px / 2, 4 * n):
+        x, y = c + t * d
+        k[round(y), round(x)] = 1.0
+    k /= k.sum()
+    return cv2.filter2D(rgb.astype(np.float32), -1, k, borderType=cv2.BORDER_REFLECT)
+
+
+def defocus(rgb: np.ndarray, radius_px: float) -> np.ndarray:
+    """A disk blur of ``radius_px`` (out of the depth of field)."""
+    if radius_px < 0.5:
+        return rgb
+    import cv2
+
+    r = math.ceil(radius_px)
+    y, x = np.mgrid[-r : r + 1, -r : r + 1]
+    k = np.clip(radius_px + 0.5 - np.hypot(x, y), 0, 1).astype(np.float32)
+    k /= k.sum()
+    return cv2.filter2D(rgb.astype(np.float32), -1, k, borderType=cv2.BORDER_REFLECT)
+
+
+def specular_bloom(rgb: np.ndarray, strength: float, threshold: float = 0.9) -> np.ndarray:
+    """Glow around saturated highlights: pixels brighter than ``threshold`` (fraction of 255)
+    are blurred over ~1 % of the image width and added back, ``strength`` times."""
+    if strength <= 0:
+        return rgb
+    import cv2
+
+    img = rgb.astype(np.float32)
+    lum = img.mean(-1)
+    bright = np.clip((lum - threshold * 255) / ((1 - threshold) * 255 + 1e-6), 0, 1)[..., None] * img
+    if not bright.any():
+        return img
+    sigma = max(1.0, 0.01 * rgb.shape[1])
+    glow = cv2.GaussianBlur(bright, (0, 0), sigma)
+    return np.clip(img + strength * glow, 0, 255)
+
+
+def smoke(rgb: np.ndarray, density: float, seed: int) -> np.ndarray:
+    """Surgical smoke: a lit, uneven haze of opacity about ``density`` over the image (a low-
+    frequency pattern from ``seed``, the same in both eyes)."""
+    if density <= 0:
+        return rgb
+    import cv2
+
+    from .assets.geometry import smooth_field_grid
+
+    H, W = rgb.shape[:2]
+    field = smooth_field_grid(np.random.default_rng(seed), 64, 6, (0.5, 2.0)).astype(np.float32)
+    alpha = np.clip(density * (0.65 + 0.35 * cv2.resize(field, (W, H), interpolation=cv2.INTER_LINEAR)), 0, 1)
+    img = rgb.astype(np.float32)
+    level = 0.3 + 0.7 * img.mean() / 255.0  # the haze is lit by the same endoscope light
+    return img * (1 - alpha[..., None]) + SMOKE_RGB * level * alpha[..., None]
+
+
+def compress(rgb: np.ndarray, quality: float) -> np.ndarray:
+    """A JPEG round trip at ``quality`` (block artefacts of video compression)."""
+    if quality <= 0:
+        return rgb
+    import cv2
+
+    img = np.clip(np.rint(rgb), 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, round(quality)])
+    if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
+        return rgb
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1]
 
 
 def apply_effects(rgb: np.ndarray, K: np.ndarray, params: dict, eye: int) -> np.ndarray:
     """All effects of ``params`` (the sample's ``effects`` record) on one eye's RGB (H, W, 3) uint8."""
-    rng = np.random.default_rng([int(params["noise_seed"]), eye])
-    out = vignette(rgb, K, float(params["vignetting"]))
-    out = sensor_noise(out, float(params["noise_std"]), rng)
+    g = params.get
+    rng = np.random.default_rng([int(g("noise_seed", 0)), eye])
+    out = defocus(rgb, float(g("defocus_px", 0.0)))
+    out = motion_blur(out, float(g("motion_blur_px", 0.0)), float(g("motion_blur_angle_deg", 0.0)))
+    out = specular_bloom(out, float(g("specular_bloom", 0.0)))
+    out = smoke(out, float(g("smoke_density", 0.0)), int(g("smoke_seed", 0)))
+    out = vignette(out, K, float(g("vignetting", 0.0)), float(g("vignette_offset_y", 0.0)))
+    out = sensor_noise(out, float(g("noise_std", 0.0)), rng)
+    out = compress(out, float(g("compression_quality", 0.0)))
     return np.rint(out).astype(np.uint8) if out.dtype != np.uint8 else out

@@ -165,12 +165,14 @@ def bilinear_valid(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.nd
 
 def _interpolation_bound(inv: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Upper estimate of bilinear interpolation error of (H, W) ``inv`` at (u, v): the largest
-    second difference along each axis over the 2x2 neighbourhood, / 4, summed over the axes."""
+    second difference along each axis over the 2x2 neighbourhood, / 2, summed over the axes
+    (a kink at fraction t between samples errs s*t*(1-t) while the larger second difference is
+    s*max(t, 1-t): the ratio peaks at 1/2)."""
     H, W = inv.shape
     pad = np.pad(inv, 1, mode="edge")
     d2u = np.abs(pad[1:-1, 2:] - 2 * pad[1:-1, 1:-1] + pad[1:-1, :-2])
     d2v = np.abs(pad[2:, 1:-1] - 2 * pad[1:-1, 1:-1] + pad[:-2, 1:-1])
-    e = (d2u + d2v) / 4.0
+    e = (d2u + d2v) / 2.0
     u0 = np.clip(np.floor(u).astype(np.int64), 0, W - 2)
     v0 = np.clip(np.floor(v).astype(np.int64), 0, H - 2)
     return np.maximum.reduce([e[v0, u0], e[v0, u0 + 1], e[v0 + 1, u0], e[v0 + 1, u0 + 1]])
@@ -218,7 +220,7 @@ def stereo_consistency(depth_l: np.ndarray, K_l: np.ndarray, c2w_l: np.ndarray, 
     z_seen = 1.0 / np.where(inv > 0, inv, np.inf)
     ok &= z_seen > z_pred * (1 - 0.01)  # otherwise something nearer hides it in the right view
     # Bilinear interpolation is exact where 1/z is planar; across a crease or on a curved surface
-    # it errs by up to |second difference| / 8 per axis. That bound, measured on the right depth
+    # it errs by up to |second difference| / 2 per axis. That bound, measured on the right depth
     # around the sample point, widens the tolerance: the check tests the data, not the sampler.
     bound = _interpolation_bound(inv_r, uv[:, 0], uv[:, 1])
     rel = np.abs(z_seen[ok] - z_pred[ok]) / z_pred[ok]

@@ -1,0 +1,361 @@
+"""Mesh building blocks for the procedural assets: the Part record, smooth random fields,
+normals, and closed UV-mapped primitives (sphere, tube, cylinder, box, tapered beam)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class Part:
+    """One mesh with one material.
+
+    vertices: (N, 3) float64 metres; faces: (F, 3) int32; uv: (N, 2) float64 in [0, 1];
+    normals: (N, 3) float64 unit vertex normals. ``meta`` holds the shape values the generator
+    drew (numbers, recorded in the sample's ``params``) and ``role`` says how the composer
+    treats it: ``solid`` (closed), ``floor`` (a sheet the camera stays above) or ``ceiling``
+    (a sheet the camera stays below).
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    normals: np.ndarray
+    albedo: tuple[float, float, float]
+    roughness: float
+    metallic: float = 0.0
+    texture: np.ndarray | None = None  # (T, T, 3) uint8 sRGB, modulated by nothing (albedo baked in)
+    meta: dict[str, Any] = field(default_factory=dict)
+    role: str = "solid"
+
+
+def smooth_field(
+    rng: np.random.Generator, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
+) -> Callable[[np.ndarray], np.ndarray]:
+    """A smooth function f(p) on (N, 3) points in ~[-1, 1]^3, values in about [-1, 1]."""
+    dirs = rng.normal(size=(n_waves, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    freqs = rng.uniform(freq[0], freq[1], size=n_waves)
+    phases = rng.uniform(0, 2 * math.pi, size=n_waves)
+    amps = rng.uniform(0.5, 1.0, size=n_waves)
+    amps /= amps.sum()
+
+    def f(p: np.ndarray) -> np.ndarray:
+        return np.sin(p @ (dirs * freqs[:, None]).T * math.pi + phases) @ amps
+
+    return f
+
+
+def smooth_field_grid(
+    rng: np.random.Generator, size: int, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
+) -> np.ndarray:
+    """:func:`smooth_field` (same draws from ``rng``) evaluated on the (size, size) grid of
+    points (u, v, 0), u along columns and v along rows in [-1, 1]; separable, so O(size²)."""
+    dirs = rng.normal(size=(n_waves, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    freqs = rng.uniform(freq[0], freq[1], size=n_waves)
+    phases = rng.uniform(0, 2 * math.pi, size=n_waves)
+    amps = rng.uniform(0.5, 1.0, size=n_waves)
+    amps /= amps.sum()
+    g = np.linspace(-1.0, 1.0, size)
+    ku = dirs[:, 0] * freqs * math.pi
+    kv = dirs[:, 1] * freqs * math.pi
+    A = g[None, :] * ku[:, None] + phases[:, None]  # (waves, size) over columns
+    B = g[None, :] * kv[:, None]  # over rows
+    # sin(A + B) = sin A cos B + cos A sin B, summed over waves with the amplitudes.
+    return (np.cos(B) * amps[:, None]).T @ np.sin(A) + (np.sin(B) * amps[:, None]).T @ np.cos(A)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (N, 3)."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    vn = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(vn, faces[:, k], fn)
+    norm = np.linalg.norm(vn, axis=1, keepdims=True)
+    return vn / np.maximum(norm, 1e-30)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) triangle areas."""
+    tri = vertices[faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def drop_degenerate(vertices: np.ndarray, faces: np.ndarray, min_area: float = 1e-14) -> np.ndarray:
+    """``faces`` without the triangles whose area is below ``min_area`` (m²)."""
+    return faces[face_areas(vertices, faces) > min_area]
+
+
+def uv_sphere(n_lat: int, n_lon: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed unit sphere with a UV seam column: vertices (N, 3), faces (F, 3), uv (N, 2)."""
+    lat = np.linspace(0, math.pi, n_lat + 1)
+    lon = np.linspace(0, 2 * math.pi, n_lon + 1)
+    th, ph = np.meshgrid(lat, lon, indexing="ij")
+    v = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    uv = np.stack([ph / (2 * math.pi), 1 - th / math.pi], -1).reshape(-1, 2)
+    idx = np.arange((n_lat + 1) * (n_lon + 1)).reshape(n_lat + 1, n_lon + 1)
+    a, b = idx[:-1, :-1], idx[:-1, 1:]
+    c, d = idx[1:, :-1], idx[1:, 1:]
+    faces = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    # Pole rows produce degenerate triangles: drop those with repeated positions.
+    return v, drop_degenerate(v, faces, 1e-12).astype(np.int32), uv
+
+
+def cube_sphere(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed unit sphere without poles: the six faces of a cube, ``n`` x ``n`` quads each,
+    pushed onto the sphere with the equal-angle map (near-uniform triangles). Each face has its
+    own vertices and a sixth of the texture (u in [k/6, (k+1)/6]); vertices (N, 3), faces, uv."""
+    g = np.tan(np.linspace(-math.pi / 4, math.pi / 4, n + 1))
+    a, b = np.meshgrid(g, g, indexing="ij")
+    verts, faces, uvs = [], [], []
+    k = 0
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            u_ax, v_ax = [i for i in range(3) if i != axis]
+            p = np.zeros((n + 1, n + 1, 3))
+            p[..., axis], p[..., u_ax], p[..., v_ax] = sign, a, b
+            p = p.reshape(-1, 3)
+            f = grid_faces(n + 1, n + 1)
+            if np.cross(np.eye(3)[v_ax], np.eye(3)[u_ax])[axis] * sign < 0:
+                f = f[:, ::-1]
+            uv = np.stack(
+                [
+                    (k + (np.arctan(a) / (math.pi / 2) + 0.5) * 0.98 + 0.01) / 6,
+                    (np.arctan(b) / (math.pi / 2) + 0.5) * 0.98 + 0.01,
+                ],
+                -1,
+            ).reshape(-1, 2)
+            faces.append(f + len(p) * k)
+            verts.append(p / np.linalg.norm(p, axis=1, keepdims=True))
+            uvs.append(uv)
+            k += 1
+    return np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(uvs)
+
+
+def welded_normals(vertices: np.ndarray, faces: np.ndarray, decimals: int = 10) -> np.ndarray:
+    """Vertex normals with coincident vertices (UV seams) sharing one normal, so seams do not
+    show in the shading."""
+    uniq, inv = np.unique(np.round(vertices, decimals), axis=0, return_inverse=True)
+    inv = inv.ravel()
+    if len(uniq) == len(vertices):
+        return vertex_normals(vertices, faces)
+    return vertex_normals(uniq, inv[faces])[inv]
+
+
+def make_part(
+    name: str,
+    v: np.ndarray,
+    f: np.ndarray,
+    uv: np.ndarray,
+    albedo,
+    roughness: float,
+    metallic: float = 0.0,
+    texture: np.ndarray | None = None,
+    meta: dict[str, Any] | None = None,
+    role: str = "solid",
+) -> Part:
+    """A :class:`Part` with its vertex normals computed and degenerate triangles removed."""
+    f = drop_degenerate(v, np.asarray(f, np.int64)).astype(np.int32)
+    return Part(
+        name,
+        v,
+        f,
+        np.asarray(uv, float),
+        welded_normals(v, f),
+        tuple(float(x) for x in albedo),
+        float(roughness),
+        float(metallic),
+        texture,
+        dict(meta or {}),
+        role,
+    )
+
+
+def grid_faces(n_rows: int, n_cols: int, wrap_cols: bool = False) -> np.ndarray:
+    """Two triangles per quad of an (n_rows, n_cols) vertex grid, row-major; each triangle's
+    normal is (d col) x (d row)."""
+    idx = np.arange(n_rows * n_cols).reshape(n_rows, n_cols)
+    if wrap_cols:
+        a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+        c, d = idx[1:], np.roll(idx[1:], -1, axis=1)
+    else:
+        a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
+    return np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([b, d, c], -1).reshape(-1, 3)])
+
+
+def _frames(center: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotation-minimising frames (tangent, side, normal) along a polyline (N, 3)."""
+    tang = np.gradient(center, axis=0)
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-30)
+    side = np.zeros_like(center)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(tang[0, 2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    s = np.cross(tang[0], ref)
+    side[0] = s / np.linalg.norm(s)
+    for i in range(1, len(center)):
+        s = side[i - 1] - np.dot(side[i - 1], tang[i]) * tang[i]
+        n = np.linalg.norm(s)
+        side[i] = s / n if n > 1e-9 else side[i - 1]
+    nrm = np.cross(side, tang)
+    return tang, side, nrm
+
+
+def tube(
+    center: np.ndarray,
+    radius: np.ndarray | float,
+    n_ring: int = 16,
+    caps: bool = True,
+    ring_scale: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    loop: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A tube of ``radius`` (scalar or (N,)) around the polyline ``center`` (N, 3): vertices,
+    faces (outward), uv (u along the tube, v around). ``caps`` closes the ends with a fan;
+    ``loop`` joins the last ring to the first (a torus; no caps). ``ring_scale(t, phi)`` may
+    modulate the radius per vertex ((N, R) → (N, R))."""
+    n = len(center)
+    r = np.broadcast_to(np.asarray(radius, float), (n,))
+    _, side, nrm = _frames(center)
+    phi = np.linspace(0, 2 * math.pi, n_ring, endpoint=False)
+    t = np.linspace(0.0, 1.0, n)
+    rr = r[:, None] * (ring_scale(t[:, None], phi[None, :]) if ring_scale is not None else 1.0)
+    ring = np.cos(phi)[None, :, None] * side[:, None, :] + np.sin(phi)[None, :, None] * nrm[:, None, :]
+    v = (center[:, None, :] + rr[..., None] * ring).reshape(-1, 3)
+    idx = np.arange(n * n_ring).reshape(n, n_ring)
+    rows = [(idx[i], idx[i + 1]) for i in range(n - 1)]
+    if loop:
+        rows.append((idx[-1], idx[0]))
+    faces = []
+    for a, c in rows:
+        b, d = np.roll(a, -1), np.roll(c, -1)
+        faces += [np.stack([a, c, b], -1), np.stack([b, c, d], -1)]
+    uv = np.stack([np.repeat(t, n_ring), np.tile(phi / (2 * math.pi), n)], -1)
+    if caps and not loop:
+        c0, c1 = n * n_ring, n * n_ring + 1
+        v = np.concatenate([v, center[[0, -1]]])
+        faces.append(np.stack([np.full(n_ring, c0), idx[0], np.roll(idx[0], -1)], -1))
+        faces.append(np.stack([np.full(n_ring, c1), np.roll(idx[-1], -1), idx[-1]], -1))
+        uv = np.concatenate([uv, [[0.0, 0.5], [1.0, 0.5]]])
+    f = np.concatenate(faces)
+    return v, _orient_outward(v, f), uv
+
+
+def _orient_outward(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Flip all faces if the mesh's signed volume is negative (a closed mesh faces outward)."""
+    tri = v[f]
+    vol = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()
+    return f[:, ::-1] if vol < 0 else f
+
+
+def cylinder(radius: float, z0: float, z1: float, n: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed cylinder along +z from ``z0`` to ``z1``: vertices, faces, uv."""
+    center = np.array([[0.0, 0.0, z0], [0.0, 0.0, z1]])
+    return tube(center, radius, n)
+
+
+def box(
+    ext: tuple[float, float, float], center: tuple[float, float, float] = (0.0, 0.0, 0.0), n: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed box with ``n`` x ``n`` quads per face and separate UVs per face (top face +z maps
+    to the whole [0, 1]² texture; the sides use thin strips at its border)."""
+    g = np.linspace(-0.5, 0.5, n + 1)
+    a, b = np.meshgrid(g, g, indexing="ij")
+    verts, faces, uvs = [], [], []
+    off = 0
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            p = np.zeros((n + 1, n + 1, 3))
+            u_ax, v_ax = [k for k in range(3) if k != axis]
+            p[..., axis] = sign * 0.5
+            p[..., u_ax], p[..., v_ax] = a, b
+            f = grid_faces(n + 1, n + 1)
+            # Outward: the normal (d col) x (d row) must point along sign * axis.
+            if np.cross(np.eye(3)[v_ax], np.eye(3)[u_ax])[axis] * sign < 0:
+                f = f[:, ::-1]
+            uv = np.stack([a + 0.5, b + 0.5], -1).reshape(-1, 2)
+            if axis != 2 or sign < 0:
+                uv = uv * 0.02  # sides and bottom: plain colour from the texture's corner
+            verts.append(p.reshape(-1, 3) * np.asarray(ext) + np.asarray(center))
+            faces.append(f + off)
+            uvs.append(uv)
+            off += (n + 1) ** 2
+    return np.concatenate(verts), np.concatenate(faces), np.concatenate(uvs)
+
+
+def beam(
+    length: float,
+    width: tuple[float, float],
+    thickness: tuple[float, float],
+    curve: float = 0.0,
+    n: int = 8,
+    y_offset: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A closed tapered beam (a jaw or blade) from the pivot at z = 0 to its tip at z = -length:
+    rectangular section ``width`` (x) x ``thickness`` (y), each (at pivot, at tip), bent by
+    ``curve`` metres in +x at the tip (quadratic), its section centred at y = ``y_offset``."""
+    s = np.linspace(0.0, 1.0, n + 1)
+    w = width[0] + (width[1] - width[0]) * s
+    h = thickness[0] + (thickness[1] - thickness[0]) * s
+    cx = curve * s**2
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], float) / 2
+    ring = np.stack(
+        [
+            cx[:, None] + corners[None, :, 0] * w[:, None],
+            y_offset + corners[None, :, 1] * h[:, None],
+            np.repeat(-length * s[:, None], 4, axis=1),
+        ],
+        -1,
+    )
+    v = ring.reshape(-1, 3)
+    f = grid_faces(n + 1, 4, wrap_cols=True)
+    last = 4 * n
+    f = np.concatenate([f, [[0, 2, 1], [0, 3, 2], [last, last + 1, last + 2], [last, last + 2, last + 3]]])
+    uv = np.stack([np.repeat(s, 4), np.tile(np.arange(4) / 4, n + 1)], -1)
+    return v, _orient_outward(v, f), uv
+
+
+def rotate(v: np.ndarray, axis: int, angle: float, pivot: np.ndarray) -> np.ndarray:
+    """Rotate points (N, 3) by ``angle`` rad about the coordinate axis ``axis`` through ``pivot``."""
+    c, s = math.cos(angle), math.sin(angle)
+    i, j = [k for k in range(3) if k != axis]
+    out = v - pivot
+    a, b = out[:, i].copy(), out[:, j].copy()
+    if axis == 1:  # right-handed about y: z -> x
+        out[:, i], out[:, j] = c * a + s * b, -s * a + c * b
+    else:
+        out[:, i], out[:, j] = c * a - s * b, s * a + c * b
+    return out + pivot
+
+
+def closed_and_manifold(vertices: np.ndarray, faces: np.ndarray, decimals: int = 9) -> bool:
+    """Whether the mesh, with coincident vertices welded, is a closed 2-manifold (every edge
+    belongs to exactly two faces)."""
+    _, inv = np.unique(np.round(vertices, decimals), axis=0, return_inverse=True)
+    f = inv.ravel()[faces]
+    e = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    e = e[e[:, 0] != e[:, 1]]
+    _, counts = np.unique(e, axis=0, return_counts=True)
+    return bool(len(counts)) and bool(np.all(counts == 2))
+
+
+@dataclass(frozen=True)
+class GenOptions:
+    """What a recipe sets for a generator beyond scale and material: ``deformation`` (multiplies
+    the shape noise), texture pattern strengths (None: the organ type's profile), the texture
+    size in texels (0: the profile's), and for instruments the jaw opening and wrist angles."""
+
+    deformation: float = 1.0
+    mottling: float | None = None
+    vessels: float | None = None
+    fat: float | None = None
+    blood: float = 0.0
+    texture_size: int = 0
+    jaw_deg: float | None = None
+    wrist_pitch_deg: float = 0.0
+    wrist_yaw_deg: float = 0.0

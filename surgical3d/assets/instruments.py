@@ -1,0 +1,203 @@
+"""da Vinci-style instruments, suture needle and thread, and task objects (pegs, suture pad).
+
+Instruments lie along +z from their tip at the origin (jaws closed, wrist straight): two jaws on
+the yaw axis 9.5 mm from the tip, a distal link up to the pitch axis (9.1 mm, 10.7 mm for the
+Maryland), then the 8.35 mm shaft (DOMAIN.md §4). The jaw opening and the wrist's pitch and yaw
+are articulated; every drawn value is in the parts' ``meta``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .geometry import GenOptions, Part, beam, box, cylinder, make_part, rotate, smooth_field, tube
+from .textures import incisions, tissue_texture
+
+SHAFT_DIAMETER_M = 0.00835
+SHAFT_LENGTH_M = 0.25
+JAW_LENGTH_M = 0.0095
+METAL = (0.6, 0.6, 0.62)
+
+
+@dataclass(frozen=True)
+class ToolSpec:
+    """Dimensions of one instrument's wrist and jaws (metres); ``curve`` bends the jaws in +x."""
+
+    wrist_m: float
+    jaw_width: tuple[float, float]
+    jaw_thickness: tuple[float, float]
+    curve: float = 0.0
+    jaw_length: float = JAW_LENGTH_M
+    max_jaw_deg: float = 60.0
+
+
+TOOLS: dict[str, ToolSpec] = {
+    "cadiere_forceps": ToolSpec(0.0091, (0.0036, 0.0018), (0.0016, 0.0008)),
+    "large_needle_driver": ToolSpec(0.0091, (0.004, 0.0028), (0.002, 0.0014), jaw_length=0.0085, max_jaw_deg=40.0),
+    "maryland_dissector": ToolSpec(0.0107, (0.0032, 0.0011), (0.0015, 0.0007), curve=0.0025),
+    "curved_scissors": ToolSpec(0.0091, (0.0032, 0.0006), (0.0007, 0.0004), curve=0.002, max_jaw_deg=45.0),
+}
+
+
+def build_tool(
+    tool: str, scale: float, albedo, roughness: float, jaw_deg: float, pitch_deg: float, yaw_deg: float
+) -> list[Part]:
+    """The parts of instrument ``tool`` with the given articulation (degrees). The shaft and the
+    wrist are tubes meeting at the same radius and bending smoothly at the pitch axis, so the
+    silhouette has no small steps (the renderer's exact-depth checks need that)."""
+    spec = TOOLS[tool]
+    r = SHAFT_DIAMETER_M / 2
+    yaw_z, pitch_z = spec.jaw_length, spec.jaw_length + spec.wrist_m
+    shaft_z0 = pitch_z + 0.003
+    pitch = math.radians(pitch_deg)
+    pivot = np.array([0.0, 0.0, pitch_z])
+    # Wrist centreline: from the shaft end down to the pitch axis, then bent by the pitch angle.
+    s_up = np.linspace(shaft_z0, pitch_z, 6)
+    s_dn = np.linspace(pitch_z, yaw_z + 0.0008, 8)[1:]
+    wrist_c = np.concatenate([np.c_[np.zeros((6, 2)), s_up], rotate(np.c_[np.zeros((7, 2)), s_dn], 1, pitch, pivot)])
+    t = np.linspace(0, 1, len(wrist_c))
+    wrist_r = r * (1 - 0.3 * np.clip((t - 0.2) / 0.6, 0, 1) ** 2)
+    wrist_r[-1] = wrist_r[-2] * 0.6  # a rounded distal end
+    parts = [
+        make_part(
+            "shaft",
+            *tube(np.array([[0, 0, shaft_z0 + SHAFT_LENGTH_M], [0, 0, shaft_z0]]), r, 40),
+            albedo,
+            roughness,
+            meta={"diameter_m": SHAFT_DIAMETER_M, "wrist_m": spec.wrist_m},
+        ),
+        make_part("wrist", *tube(wrist_c, wrist_r, 40), METAL, 0.35, 1.0),
+    ]
+    jaw = math.radians(jaw_deg)
+    yaw = math.radians(yaw_deg)
+    for side, name in ((1, "jaw_upper"), (-1, "jaw_lower")):
+        v, f, uv = beam(
+            spec.jaw_length,
+            spec.jaw_width,
+            spec.jaw_thickness,
+            spec.curve,
+            y_offset=side * (spec.jaw_thickness[0] / 2 + 0.0002),
+        )
+        v[:, 2] += yaw_z + 0.0015  # the jaw root sits inside the wrist's rounded end
+        # Jaws turn about the yaw axis (x, through z = yaw_z): opening split between the two.
+        v = rotate(v, 0, side * jaw / 2 + yaw, np.array([0.0, 0.0, yaw_z]))
+        v = rotate(v, 1, pitch, pivot)
+        parts.append(make_part(name, v, f, uv, METAL, 0.3, 1.0))
+    for p in parts:
+        p.vertices = p.vertices * scale
+    parts[0].meta.update(
+        {
+            "jaw_deg": jaw_deg,
+            "wrist_pitch_deg": pitch_deg,
+            "wrist_yaw_deg": yaw_deg,
+            "tool_index": float(list(TOOLS).index(tool)),
+        }
+    )
+    return parts
+
+
+def _articulation(rng: np.random.Generator, spec: ToolSpec, opts: GenOptions) -> tuple[float, float, float]:
+    jaw = float(rng.uniform(0, spec.max_jaw_deg)) if opts.jaw_deg is None else min(opts.jaw_deg, spec.max_jaw_deg)
+    return jaw, opts.wrist_pitch_deg, opts.wrist_yaw_deg
+
+
+def _tool_generator(tool: str):
+    def gen(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+        opts = opts or GenOptions()
+        return build_tool(tool, scale, albedo, roughness, *_articulation(rng, TOOLS[tool], opts))
+
+    gen.__doc__ = f"A {tool.replace('_', ' ')} (see :data:`TOOLS`)."
+    gen.__name__ = f"gen_{tool}"
+    return gen
+
+
+def gen_instrument(rng, scale, albedo, roughness, opts: GenOptions | None = None, jaw_deg: float | None = None):
+    """One of the four instruments, chosen uniformly (``meta["tool_index"]`` says which)."""
+    opts = opts or GenOptions()
+    tool = list(TOOLS)[int(rng.integers(len(TOOLS)))]
+    spec = TOOLS[tool]
+    jaw, pitch, yaw = _articulation(rng, spec, opts)
+    return build_tool(tool, scale, albedo, roughness, jaw if jaw_deg is None else jaw_deg, pitch, yaw)
+
+
+# Suture needles: (name, arc length m, wire diameter m); all 1/2 circle (DOMAIN.md [E]).
+NEEDLES = (("SH", 0.026, 0.0006), ("SH-1", 0.022, 0.0005), ("RB-1", 0.017, 0.0004), ("CT-1", 0.036, 0.0008))
+
+
+def gen_suture_needle(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A half-circle suture needle (SH, SH-1, RB-1 or CT-1) lying on its side, pointed tip."""
+    k = int(rng.integers(len(NEEDLES)))
+    _, arc_len, wire = NEEDLES[k]
+    R = arc_len / math.pi * scale
+    a = np.linspace(0, math.pi, 32)
+    center = np.c_[R * np.cos(a), R * np.sin(a) - R / 2, np.full_like(a, wire * scale / 2)]
+    radius = wire * scale / 2 * np.minimum(1.0, 0.15 + (math.pi - a) / 0.35)  # taper to the point
+    v, f, uv = tube(center, radius, 8)
+    meta = {"needle_index": float(k), "arc_length_m": arc_len * scale, "wire_diameter_m": wire * scale}
+    return [make_part("needle", v, f, uv, albedo, roughness, metallic=1.0, meta=meta)]
+
+
+def gen_suture_thread(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A 2-0 suture thread (0.3 mm) 8–15 cm long, lying on the tissue in loose curves."""
+    opts = opts or GenOptions()
+    length = rng.uniform(0.08, 0.15) * scale
+    r = 0.00015 * scale
+    field_x, field_y = smooth_field(rng, 3, (0.5, 1.5)), smooth_field(rng, 3, (0.5, 1.5))
+    t = np.linspace(-1, 1, 120)
+    p = np.c_[t, 0.5 * t, -t]
+    center = np.c_[
+        t * length / 2 + 0.1 * length * field_x(p),
+        0.25 * length * opts.deformation * field_y(p),
+        np.full_like(t, r * 1.5),
+    ]
+    v, f, uv = tube(center, r, 6)
+    return [make_part("thread", v, f, uv, albedo, roughness, meta={"length_m": length, "diameter_m": 2 * r})]
+
+
+def gen_peg(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A peg-transfer object: a rubber ring on a short post (FLS-style), 4 mm post, 12 mm ring."""
+    post_h = rng.uniform(0.008, 0.014) * scale
+    post = make_part("post", *cylinder(0.002 * scale, 0.0, post_h, 16), (0.85, 0.85, 0.85), 0.4)
+    a = np.linspace(0, 2 * math.pi, 32, endpoint=False)
+    R, rr = 0.006 * scale, 0.0016 * scale
+    center = np.c_[R * np.cos(a), R * np.sin(a), np.full_like(a, rr + post_h * rng.uniform(0.0, 0.4))]
+    ring = make_part("ring", *tube(center, rr, 10, loop=True), albedo, roughness, meta={"post_height_m": post_h})
+    return [ring, post]
+
+
+def gen_suture_pad(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A silicone suture-practice pad 10 × 7 × 1.2 cm with two to four incisions."""
+    opts = opts or GenOptions()
+    ext = np.array([0.1, 0.07, 0.012]) * scale
+    v, f, uv = box(tuple(ext), (0.0, 0.0, ext[2] / 2), n=6)
+    tex = tissue_texture(rng, albedo, opts.texture_size or 256, mottling=opts.mottling or 0.08)
+    n_cuts = int(rng.integers(2, 5))
+    tex = incisions(tex, rng, n_cuts)
+    return [make_part("pad", v, f, uv, albedo, roughness, texture=tex, meta={"incisions": float(n_cuts)})]
+
+
+INSTRUMENT_ALBEDO = {
+    "instrument": ((0.06, 0.1), (0.06, 0.1), (0.06, 0.1)),
+    **{t: ((0.06, 0.1), (0.06, 0.1), (0.06, 0.1)) for t in TOOLS},
+    "suture_needle": ((0.55, 0.7), (0.55, 0.7), (0.56, 0.72)),
+    "suture_thread": ((0.2, 0.35), (0.05, 0.12), (0.35, 0.55)),  # violet polyglactin
+    "peg": ((0.05, 0.9), (0.05, 0.9), (0.05, 0.9)),
+    "suture_pad": ((0.7, 0.85), (0.45, 0.6), (0.4, 0.52)),
+}
+
+INSTRUMENTS = {
+    "instrument": gen_instrument,
+    **{t: _tool_generator(t) for t in TOOLS},
+    "suture_needle": gen_suture_needle,
+    "suture_thread": gen_suture_thread,
+    "peg": gen_peg,
+    "suture_pad": gen_suture_pad,
+}
+
+# Kinds that are tools entering the view (placed by the composer like instruments).
+TOOL_KINDS = frozenset({"instrument", *TOOLS})
+# Kinds grouped under /World/Instruments (not tissue for the coverage check).
+OBJECT_KINDS = frozenset({*TOOL_KINDS, "suture_needle", "suture_thread", "peg"})

@@ -1,0 +1,402 @@
+"""Procedural organs and tissue (sizes from DOMAIN.md §4): liver with lobes, gallbladder,
+stomach, small-bowel loops, colon, kidney, spleen, abdominal wall, tissue bed, fat and vessels.
+
+Each generator is ``fn(rng, scale, albedo, roughness, opts) -> list[Part]``: closed, UV-mapped
+meshes in metres (object frame, +z up, resting on z = 0), textured from the organ's profile.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .geometry import GenOptions, Part, cube_sphere, grid_faces, make_part, smooth_field, tube, uv_sphere
+from .textures import DEFAULT_PROFILE, PROFILES, TextureParams, tissue_texture
+
+
+def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions) -> np.ndarray:
+    """The organ type's texture with the recipe's overrides of its profile."""
+    prof, size = PROFILES.get(kind, DEFAULT_PROFILE)
+    params = TextureParams(
+        prof.mottling if opts.mottling is None else opts.mottling,
+        prof.vessels if opts.vessels is None else opts.vessels,
+        prof.fat if opts.fat is None else opts.fat,
+        opts.blood,
+    )
+    return tissue_texture(rng, albedo, opts.texture_size or size, params=params)
+
+
+def _dims(rng: np.random.Generator, base_m: tuple[float, ...], scale: float, jitter: float = 0.1) -> np.ndarray:
+    return np.asarray(base_m) * scale * rng.uniform(1 - jitter, 1 + jitter, len(base_m))
+
+
+def blob(
+    rng: np.random.Generator,
+    name: str,
+    radii_m,
+    bumpiness: float,
+    albedo,
+    roughness: float,
+    flatten_bottom: bool = True,
+    res: int = 16,
+    shape=None,
+    texture: np.ndarray | None = None,
+    kind: str = "",
+) -> Part:
+    """A deformed ellipsoid resting on z = 0 (organ-like), closed, UV-mapped; a cube-sphere of
+    ``res`` quads per face edge (no poles). ``shape(v)`` may reshape the unit-sphere points
+    (N, 3) before the radii are applied."""
+    v, f, uv = cube_sphere(res)
+    if shape is not None:
+        v = shape(v)
+    field = smooth_field(rng, 6, (0.5, 1.5))
+    v = v * (1 + bumpiness * field(v))[:, None]
+    v = v * np.asarray(radii_m)
+    if flatten_bottom:
+        # Organs sag onto what they rest on: compress the lower half.
+        low = v[:, 2] < 0
+        v[low, 2] *= 0.35
+    v[:, 2] -= v[:, 2].min()
+    if texture is None:
+        texture = tissue_texture(rng, albedo)
+    meta = {f"size_{a}_m": float(2 * r) for a, r in zip("xyz", radii_m)}
+    return make_part(name, v, f, uv, albedo, roughness, texture=texture, meta=meta)
+
+
+def gen_liver(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """One closed surface shaped into lobes: a large right lobe, a thinner left lobe past a
+    notch (the falciform ligament) on the sharp anterior edge, and, half the time, a caudate
+    bulge underneath; wedge-shaped, under 17 cm across. A single surface, so no lobe hides
+    part of another at nearly the same depth."""
+    opts = opts or GenOptions()
+    tex = texture_for(rng, "liver", albedo, opts)
+    r = _dims(rng, (0.076, 0.058, 0.034), scale)
+    split = rng.uniform(0.15, 0.45)  # where the left lobe begins, in unit x
+    notch = rng.uniform(0.15, 0.3)
+    caudate = float(rng.uniform() < 0.5)
+
+    def lobes(v):
+        v = v.copy()
+        x, y = v[:, 0], v[:, 1]
+        left = 0.5 * (1 + np.tanh(6 * (x - split)))
+        v[:, 2] *= (1 - 0.3 * (1 + np.tanh(1.5 * y))) * (1 - 0.4 * left)  # thin anterior edge, thin left lobe
+        v[:, 1] -= notch * np.exp(-(((x - split) / 0.12) ** 2)) * np.clip(y, 0, None)  # the notch
+        v[:, 2] -= caudate * 0.35 * np.exp(-(((x + 0.1) / 0.25) ** 2 + ((y + 0.4) / 0.25) ** 2)) * (v[:, 2] < 0)
+        return v
+
+    p = blob(rng, "liver", r, 0.08 * opts.deformation, albedo, roughness, shape=lobes, texture=tex, res=20)
+    p.meta.update({"lobes": 2.0 + caudate, "left_lobe_start": split, "notch_depth": notch})
+    return [p]
+
+
+def gen_gallbladder(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A pear: 8–9 cm long, 4–5 cm across at the fundus, narrowing to the neck, slightly bent."""
+    opts = opts or GenOptions()
+    r = _dims(rng, (0.043, 0.027, 0.025), scale, 0.08)
+
+    def pear(v):
+        v = v.copy()
+        k = 0.55 + 0.45 * (v[:, 0] + 1) / 2
+        v[:, 1:] *= k[:, None]
+        v[:, 2] += 0.2 * v[:, 0] ** 2
+        return v
+
+    return [
+        blob(
+            rng,
+            "gallbladder",
+            r,
+            0.06 * opts.deformation,
+            albedo,
+            roughness,
+            flatten_bottom=False,
+            shape=pear,
+            texture=texture_for(rng, "gallbladder", albedo, opts),
+        )
+    ]
+
+
+def gen_kidney(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A bean 9–13 × 4–5 × 2.5–4 cm with the hilum indented on its medial side."""
+    opts = opts or GenOptions()
+    r = _dims(rng, (0.055, 0.024, 0.022), scale, 0.12)
+
+    def bean(v):
+        v = v.copy()
+        v[:, 1] -= 0.35 * np.exp(-((v[:, 0] / 0.45) ** 2)) * (v[:, 1] > -0.2)
+        return v
+
+    return [
+        blob(
+            rng,
+            "kidney",
+            r,
+            0.05 * opts.deformation,
+            albedo,
+            roughness,
+            shape=bean,
+            texture=texture_for(rng, "kidney", albedo, opts),
+        )
+    ]
+
+
+def gen_spleen(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A crescent about 12 × 7 × 5 cm with a concave visceral face."""
+    opts = opts or GenOptions()
+    r = _dims(rng, (0.06, 0.035, 0.032), scale)
+
+    def crescent(v):
+        v = v.copy()
+        v[:, 1] += 0.45 * v[:, 0] ** 2 - 0.2
+        return v
+
+    return [
+        blob(
+            rng,
+            "spleen",
+            r,
+            0.07 * opts.deformation,
+            albedo,
+            roughness,
+            shape=crescent,
+            texture=texture_for(rng, "spleen", albedo, opts),
+        )
+    ]
+
+
+def gen_sphere(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A plain sphere of radius 1 cm × scale (calibration and tests)."""
+    v, f, uv = uv_sphere(32, 64)
+    v = v * 0.01 * scale
+    v[:, 2] += 0.01 * scale
+    return [make_part("sphere", v, f, uv, albedo, roughness)]
+
+
+def _rest(v: np.ndarray) -> np.ndarray:
+    v[:, 2] -= v[:, 2].min()
+    return v
+
+
+def gen_small_bowel(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """Loops of small bowel (2.5–3 cm diameter): a meander of straight legs joined by U-turns
+    whose inner radius stays positive, draped with a smooth vertical wobble."""
+    opts = opts or GenOptions()
+    r = 0.0135 * scale * rng.uniform(0.92, 1.1)
+    n_legs = int(rng.integers(2, 5))
+    leg = rng.uniform(0.05, 0.09) * scale
+    bend = 1.3 * r
+    pts = []
+    for i in range(n_legs):
+        x = i * 2 * bend
+        y = np.linspace(0, leg, 24) if i % 2 == 0 else np.linspace(leg, 0, 24)
+        pts.append(np.c_[np.full(24, x), y, np.zeros(24)])
+        if i < n_legs - 1:
+            a = np.linspace(math.pi, 0, 14)[1:-1] if i % 2 == 0 else np.linspace(math.pi, 2 * math.pi, 14)[1:-1]
+            yc = leg if i % 2 == 0 else 0.0
+            pts.append(np.c_[x + bend + bend * np.cos(a), yc + bend * np.sin(a), np.zeros(12)])
+    center = np.concatenate(pts)
+    field = smooth_field(rng, 3, (0.5, 1.5))
+    span = max(leg, 2 * bend * n_legs)
+    center[:, 2] = r * 0.85 + 0.25 * r * opts.deformation * field(center / span * 2)
+    center[:, :2] -= center[:, :2].mean(0)
+    v, f, uv = tube(center, r, 24)
+    tex = texture_for(rng, "small_bowel", albedo, opts)
+    meta = {
+        "radius_m": r,
+        "length_m": float(np.linalg.norm(np.diff(center, axis=0), axis=1).sum()),
+        "legs": float(n_legs),
+    }
+    return [make_part("small_bowel", _rest(v), f, uv, albedo, roughness, texture=tex, meta=meta)]
+
+
+def gen_colon(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A colon segment (5–7 cm diameter) along a gentle arc, with haustral pouches and three
+    taeniae grooves."""
+    opts = opts or GenOptions()
+    r = 0.03 * scale * rng.uniform(0.85, 1.15)
+    length = rng.uniform(0.18, 0.28) * scale
+    bend = rng.uniform(-0.5, 0.5)
+    t = np.linspace(-0.5, 0.5, 48)
+    center = np.c_[t * length, bend * length * (t**2 - 0.25), np.full_like(t, r * 0.9)]
+    pitch = rng.uniform(0.025, 0.04) * scale
+    amp = 0.1 * opts.deformation
+
+    def haustra(tt, phi):
+        s = (tt - 0.5) * length
+        return (
+            (1 + amp * np.abs(np.sin(math.pi * s / pitch)))
+            * (1 - 0.06 * np.cos(3 * phi))
+            * np.minimum(1.0, 0.5 + 6 * np.minimum(tt, 1 - tt))
+        )
+
+    v, f, uv = tube(center, r, 40, ring_scale=haustra)
+    meta = {"radius_m": r, "length_m": length, "haustra_pitch_m": pitch}
+    return [
+        make_part(
+            "colon", _rest(v), f, uv, albedo, roughness, texture=texture_for(rng, "colon", albedo, opts), meta=meta
+        )
+    ]
+
+
+def gen_stomach(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A J-shaped stomach lying on its side: a tube along a ~200° arc whose radius shrinks from
+    the fundus (4–5 cm) to the pylorus (~2 cm); greater curvature 25–30 cm."""
+    opts = opts or GenOptions()
+    arc = math.radians(rng.uniform(170, 210))
+    rc = rng.uniform(0.04, 0.05) * scale
+    r0, r1 = rng.uniform(0.04, 0.05) * scale, rng.uniform(0.018, 0.024) * scale
+    a = np.linspace(0, arc, 40)
+    center = np.c_[rc * np.cos(a), rc * np.sin(a), np.zeros_like(a)]
+    radius = r0 + (r1 - r0) * (a / arc) ** 0.8
+    field = smooth_field(rng, 4, (0.5, 1.5))
+    center[:, 2] = radius * 0.7 + 0.1 * r0 * opts.deformation * field(center / rc)
+    v, f, uv = tube(center, radius, 40, ring_scale=lambda tt, phi: 1 - 0.25 * (np.sin(phi) < 0) * np.sin(phi) ** 2)
+    v[:, :2] -= center[:, :2].mean(0)
+    meta = {"greater_curvature_m": float((rc + r0 * 0.8) * arc), "fundus_radius_m": r0}
+    return [
+        make_part(
+            "stomach", _rest(v), f, uv, albedo, roughness, texture=texture_for(rng, "stomach", albedo, opts), meta=meta
+        )
+    ]
+
+
+def gen_fat(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A cluster of 3–7 soft flattened fat lobules (1–2.5 cm) in a 6 cm patch."""
+    opts = opts or GenOptions()
+    tex = texture_for(rng, "fat", albedo, opts)
+    n = int(rng.integers(3, 8))
+    parts = []
+    for i in range(n):
+        r = _dims(rng, (0.018, 0.015, 0.009), scale, 0.35)
+        p = blob(rng, f"lobule{i}", r, 0.15 * opts.deformation, albedo, roughness, res=10, texture=tex)
+        p.vertices[:, :2] += rng.uniform(-0.03, 0.03, 2) * scale
+        parts.append(p)
+    parts[0].meta["lobules"] = float(n)
+    return parts
+
+
+def gen_vessel(rng, scale, albedo, roughness, opts: GenOptions | None = None):
+    """A vessel (3–6 mm radius, 10–15 cm) lying on the tissue along a smooth curve, with one to
+    three thinner branches."""
+    opts = opts or GenOptions()
+    tex = texture_for(rng, "vessel", albedo, opts)
+    r = rng.uniform(0.003, 0.006) * scale
+    length = rng.uniform(0.1, 0.15) * scale
+    field = smooth_field(rng, 3, (0.5, 1.2))
+    t = np.linspace(-0.5, 0.5, 40)
+    center = np.c_[t * length, 0.15 * length * field(np.c_[t, t, t]) * opts.deformation, np.full_like(t, r * 0.8)]
+    parts = [
+        make_part(
+            "trunk",
+            *tube(center, r * (1 - 0.3 * (t + 0.5)), 12),
+            albedo,
+            roughness,
+            texture=tex,
+            meta={"radius_m": r, "length_m": length},
+        )
+    ]
+    n_br = int(rng.integers(1, 4))
+    for b in range(n_br):
+        k = int(rng.integers(8, 32))
+        ang = rng.uniform(0.4, 1.0) * rng.choice([-1, 1])
+        tang = center[k + 1, :2] - center[k - 1, :2]
+        base = math.atan2(tang[1], tang[0]) + ang
+        s = np.linspace(0, rng.uniform(0.3, 0.5) * length, 16)
+        rb = r * rng.uniform(0.4, 0.65)
+        br = np.c_[center[k, 0] + s * math.cos(base), center[k, 1] + s * math.sin(base), np.full_like(s, rb * 0.8)]
+        parts.append(make_part(f"branch{b}", *tube(br, rb * (1 - 0.4 * s / s[-1]), 10), albedo, roughness, texture=tex))
+    parts[0].meta["branches"] = float(n_br)
+    return parts
+
+
+def gen_tissue_bed(rng, scale, albedo, roughness, opts: GenOptions | None = None, size_m: float = 0.6, n: int = 96):
+    """The peritoneal floor: a gently undulating sheet centred on the origin at z ≈ 0."""
+    opts = opts or GenOptions()
+    size = size_m * scale
+    g = np.linspace(-size / 2, size / 2, n)
+    x, y = np.meshgrid(g, g)
+    field = smooth_field(rng, 6, (0.8, 2.5))
+    p = np.stack([x / size * 2, y / size * 2, np.zeros_like(x)], -1).reshape(-1, 3)
+    z = 0.006 * opts.deformation * field(p)
+    v = np.stack([x.ravel(), y.ravel(), z], -1)
+    uv = np.stack([x.ravel() / size + 0.5, y.ravel() / size + 0.5], -1)
+    return [
+        make_part(
+            "tissue_bed",
+            v,
+            grid_faces(n, n),
+            uv,
+            albedo,
+            roughness,
+            texture=texture_for(rng, "tissue_bed", albedo, opts),
+            role="floor",
+        )
+    ]
+
+
+def gen_abdominal_wall(rng, scale, albedo, roughness, opts: GenOptions | None = None, n: int = 48):
+    """The insufflated abdominal wall: a dome (spherical cap) 20–26 cm above the floor spanning
+    60 cm, facing down into the peritoneal cavity, with muscle folds. A sheet the camera stays
+    below (``role = "ceiling"``)."""
+    opts = opts or GenOptions()
+    height = rng.uniform(0.2, 0.26) * scale
+    half = 0.3 * scale
+    R = (half**2 + height**2) / (2 * height)  # sphere through the rim (z = 0) and the apex
+    g = np.linspace(-half, half, n)
+    x, y = np.meshgrid(g, g)
+    rho2 = np.minimum(x**2 + y**2, half**2)
+    field = smooth_field(rng, 6, (1.0, 3.0))
+    p = np.stack([x / half, y / half, np.zeros_like(x)], -1).reshape(-1, 3)
+    z = (np.sqrt(R**2 - rho2) - (R - height)).ravel() + 0.008 * scale * opts.deformation * field(p)
+    v = np.stack([x.ravel(), y.ravel(), z], -1)
+    f = grid_faces(n, n)[:, ::-1]  # normals point down, into the cavity
+    uv = np.stack([x.ravel() / (2 * half) + 0.5, y.ravel() / (2 * half) + 0.5], -1)
+    return [
+        make_part(
+            "abdominal_wall",
+            v,
+            f,
+            uv,
+            albedo,
+            roughness,
+            role="ceiling",
+            texture=texture_for(rng, "abdominal_wall", albedo, opts),
+            meta={"height_m": height},
+        )
+    ]
+
+
+ORGANS = {
+    "tissue_bed": gen_tissue_bed,
+    "abdominal_wall": gen_abdominal_wall,
+    "liver": gen_liver,
+    "gallbladder": gen_gallbladder,
+    "stomach": gen_stomach,
+    "small_bowel": gen_small_bowel,
+    "bowel": gen_small_bowel,  # the quickstart's name for small bowel
+    "colon": gen_colon,
+    "kidney": gen_kidney,
+    "spleen": gen_spleen,
+    "fat": gen_fat,
+    "vessel": gen_vessel,
+    "sphere": gen_sphere,
+}
+
+# Linear-RGB albedo ranges by kind (DOMAIN.md "Recommended randomisation defaults"; [E] for the
+# organs it does not list).
+ORGAN_ALBEDO: dict[str, tuple[tuple[float, float], ...]] = {
+    "liver": ((0.35, 0.55), (0.08, 0.2), (0.06, 0.15)),
+    "gallbladder": ((0.25, 0.4), (0.3, 0.45), (0.12, 0.22)),
+    "stomach": ((0.6, 0.8), (0.35, 0.5), (0.35, 0.48)),
+    "small_bowel": ((0.6, 0.85), (0.35, 0.55), (0.35, 0.5)),
+    "bowel": ((0.6, 0.85), (0.35, 0.55), (0.35, 0.5)),
+    "colon": ((0.6, 0.8), (0.38, 0.55), (0.32, 0.45)),
+    "kidney": ((0.35, 0.5), (0.1, 0.2), (0.08, 0.15)),
+    "spleen": ((0.3, 0.45), (0.06, 0.14), (0.1, 0.2)),
+    "abdominal_wall": ((0.6, 0.85), (0.35, 0.55), (0.35, 0.5)),
+    "tissue_bed": ((0.6, 0.85), (0.35, 0.55), (0.35, 0.5)),
+    "fat": ((0.7, 0.85), (0.55, 0.7), (0.3, 0.45)),
+    "vessel": ((0.3, 0.55), (0.03, 0.1), (0.05, 0.25)),
+    "sphere": ((0.5, 0.5), (0.5, 0.5), (0.5, 0.5)),
+}
