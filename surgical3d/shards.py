@@ -79,7 +79,9 @@ def schema() -> pa.Schema:
         b"huggingface": json.dumps({"info": {"features": features}}).encode(),
         b"surgical3d": json.dumps({"schema_version": SCHEMA_VERSION}).encode(),
     }
-    return pa.schema([pa.field(n, t, nullable=null) for n, t, null, _ in COLUMNS], metadata=meta)
+    # datasets keeps an Image feature only when the Arrow field is nullable; write_shard still
+    # rejects a row that lacks a required image.
+    return pa.schema([pa.field(n, t, nullable=null or t == IMAGE) for n, t, null, _ in COLUMNS], metadata=meta)
 
 
 # --------------------------------------------------------------------------------------------
