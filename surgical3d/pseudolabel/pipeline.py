@@ -1,0 +1,654 @@
+"""``pseudolabel_dataset``: real stereo recordings → rectified, confidence-filtered shard rows.
+
+Per recording: check it (frame counts, layout, calibration), rectify, sample frames, skip
+blurry and near-duplicate ones, label each pair, keep the pixels that pass the confidence,
+depth-range and mask filters, and drop a frame with too few of them. Rows follow schema v1
+with ``source = "pseudo"``; the left depth holds only kept pixels, the left confidence the
+full map (so a stricter filter needs no relabelling) and ``params`` the threshold used.
+
+Work is resumable per recording: each finished recording's shards wait under ``DIR/.parts``
+and are listed in ``DIR/.surgical3d-pseudolabel.json``; a rerun with the same options labels
+only the rest. Once every recording is done (or skipped as bad), the shards are linked into
+``DIR/data/{split}-{i:05d}-of-{n:05d}.parquet`` and the manifest, card and preview written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import json
+import logging
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import SCHEMA_VERSION, shards
+from ..errors import DatasetError, RecipeError, VideoError
+from . import labelers
+from .calibration import (
+    UNITS,
+    CalibrationError,
+    StereoCalibration,
+    find_calibration,
+    load_calibration,
+    rectified_calibration,
+)
+from .discover import discover_sources
+from .frames import (
+    MASKS,
+    OpenedSource,
+    canonical_layout,
+    exclusion_mask,
+    open_source,
+    sample_indices,
+    sharpness,
+    thumbnail,
+)
+from .rectify import Rectification, rectify_calibration
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "surgical3d.json"
+STATE_FILE = ".surgical3d-pseudolabel.json"
+PARTS_DIR = ".parts"
+#: Confidence is stored as a 16-bit PNG: confidence = value × CONFIDENCE_SCALE.
+CONFIDENCE_SCALE = 1.0 / 65535.0
+DEPTH_SCALE = 1e-5
+ON_BAD_FILES = ("raise", "skip")
+
+
+@dataclass(frozen=True)
+class PseudolabelOptions:
+    """Everything that shapes the output (its text is the dataset's ``recipe``)."""
+
+    labeler: str = "sgbm"  # a registered labeler name (labelers.names())
+    checkpoint: str | None = None  # geometry labeler weights
+    device: str = "auto"  # model labelers: auto | cpu | cuda[:i]
+    labeler_options: dict[str, Any] = field(default_factory=dict)  # extra keyword options of the labeler
+    layout: str | None = None  # None: detect; stacked | side-by-side | interlaced | separate | pairs
+    calibration: str | None = None  # one file for every recording; None: find one beside each
+    calibration_units: str = "auto"  # unit of T in calibration files: auto | mm | m
+    assume_rectified: bool = False  # frames are rectified: use fx (fy, cx, cy) and baseline_m
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    baseline_m: float | None = None
+    every: int = 1  # take every N-th frame ...
+    per_second: float | None = None  # ... or this many frames per second of video
+    start: int = 0  # first frame index
+    max_frames: int | None = None  # candidate frames per recording
+    min_sharpness: float = 5.0  # skip frames whose variance of Laplacian is lower (0: keep all)
+    max_duplicate_diff: float = 0.5  # skip frames whose thumbnail differs less (grey levels) from the last one
+    masks: tuple[str, ...] = ("specular",)  # pixels to drop: specular, instruments
+    min_confidence: float = 0.5  # keep pixels with confidence >= this ...
+    confidence_quantile: float | None = None  # ... and >= this per-frame quantile of the matched pixels
+    min_depth_m: float = 0.02
+    max_depth_m: float = 0.25
+    min_valid_fraction: float = 0.3  # drop a frame keeping fewer pixels than this fraction
+    frames_per_shard: int = 64
+    split: str = "train"
+    image_format: str = "png"  # png | jpeg for the RGB images
+
+    def validate(self) -> None:
+        """Raise RecipeError naming the command-line option of the first bad value."""
+        labelers.get(self.labeler)
+        canonical_layout(self.layout)
+        checks = [
+            (
+                "--calibration-units",
+                self.calibration_units,
+                self.calibration_units in UNITS,
+                f"must be one of {list(UNITS)}",
+            ),
+            ("--every", self.every, self.every >= 1, "must be >= 1"),
+            ("--per-second", self.per_second, self.per_second is None or self.per_second > 0, "must be > 0"),
+            ("--start", self.start, self.start >= 0, "must be >= 0"),
+            ("--max-frames", self.max_frames, self.max_frames is None or self.max_frames >= 1, "must be >= 1"),
+            ("--min-confidence", self.min_confidence, 0 <= self.min_confidence <= 1, "must be in [0, 1]"),
+            (
+                "--confidence-quantile",
+                self.confidence_quantile,
+                self.confidence_quantile is None or 0 <= self.confidence_quantile < 1,
+                "must be in [0, 1)",
+            ),
+            (
+                "--depth-range-m",
+                [self.min_depth_m, self.max_depth_m],
+                0 < self.min_depth_m < self.max_depth_m <= 65535 * DEPTH_SCALE,
+                f"needs 0 < min < max <= {65535 * DEPTH_SCALE:.3f} m",
+            ),
+            ("--min-valid-fraction", self.min_valid_fraction, 0 <= self.min_valid_fraction <= 1, "must be in [0, 1]"),
+            ("--frames-per-shard", self.frames_per_shard, self.frames_per_shard >= 1, "must be >= 1"),
+            ("--split", self.split, self.split.isidentifier(), "must be an identifier"),
+            ("--image-format", self.image_format, self.image_format in ("png", "jpeg"), "must be png or jpeg"),
+        ]
+        for key, value, ok, rule in checks:
+            if not ok:
+                raise RecipeError(key, value, rule)
+        for m in self.masks:
+            if m not in MASKS:
+                raise RecipeError("--mask", m, f"unknown mask (known: {', '.join(MASKS)})")
+        if self.assume_rectified and (self.fx is None or self.baseline_m is None):
+            raise RecipeError("--assume-rectified", True, "needs --fx and --baseline-m")
+
+    def text(self) -> str:
+        """``key = value`` lines (JSON values), sorted: the dataset's recipe text."""
+        d = dataclasses.asdict(self)
+        d["masks"] = list(self.masks)
+        return "".join(f"{k} = {json.dumps(v, sort_keys=True)}\n" for k, v in sorted(d.items()))
+
+
+# --------------------------------------------------------------------------------------------
+# One frame
+
+
+def filter_label(
+    depth_m: np.ndarray, confidence: np.ndarray, exclude: np.ndarray | None, opts: PseudolabelOptions
+) -> tuple[np.ndarray, float]:
+    """Pixels to keep: (H, W) bool, and the absolute confidence threshold used (the larger of
+    ``min_confidence`` and the per-frame ``confidence_quantile`` of the matched pixels)."""
+    thr = opts.min_confidence
+    matched = (depth_m > 0) & (confidence > 0)
+    if opts.confidence_quantile is not None and matched.any():
+        thr = max(thr, float(np.quantile(confidence[matched], opts.confidence_quantile)))
+    keep = matched & (confidence >= thr) & (depth_m >= opts.min_depth_m) & (depth_m <= opts.max_depth_m)
+    if exclude is not None:
+        keep &= ~exclude
+    return keep, thr
+
+
+def label_frame(
+    left: np.ndarray, right: np.ndarray, rect: Rectification, labeler: labelers.Labeler, opts: PseudolabelOptions
+) -> tuple[labelers.StereoLabel, np.ndarray, float, np.ndarray]:
+    """Rectified pair → (label, keep mask (H, W) bool, threshold, exclusion mask (H, W) bool)."""
+    lab = labeler.label(left, right, rect.K_left, rect.K_right, rect.baseline_m)
+    if lab.depth_m.shape != left.shape[:2] or lab.confidence.shape != left.shape[:2]:
+        raise ValueError(f"labeler {labeler.name} returned {lab.depth_m.shape} depth for a {left.shape} image")
+    exclude = exclusion_mask(left, opts.masks) if opts.masks else np.zeros(left.shape[:2], bool)
+    exclude |= (left == 0).all(-1)  # outside the rectified image
+    keep, thr = filter_label(lab.depth_m, lab.confidence, exclude, opts)
+    return lab, keep, thr, exclude
+
+
+_ENCODER: list[Any] = []
+
+
+def _encoder():
+    if not _ENCODER:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _ENCODER.append(ThreadPoolExecutor(max_workers=4, thread_name_prefix="surgical3d-encode"))
+    return _ENCODER[0]
+
+
+def make_row(
+    key: str,
+    relpath: str,
+    index: int,
+    left: np.ndarray,
+    right: np.ndarray,
+    depth_m: np.ndarray,
+    confidence: np.ndarray,
+    rect: Rectification,
+    identity: str,
+    params: dict[str, Any],
+    options_sha: str,
+    image_format: str,
+) -> dict[str, Any]:
+    """One schema-v1 row of a pseudo-labelled pair (world = this frame's rectified left camera)."""
+    H, W = left.shape[:2]
+    sid = f"{key}-{index:08d}"
+    ext = "png" if image_format == "png" else "jpg"
+    right_c2w = np.eye(4)
+    right_c2w[0, 3] = rect.baseline_m
+    conf_q = np.clip(np.rint(confidence.astype(np.float32) / np.float32(CONFIDENCE_SCALE)), 0, 65535).astype(np.uint16)
+    # PNG encoding is a third of a frame's time at 1280x1024; cv2.imencode releases the GIL.
+    jobs = [
+        _encoder().submit(shards.encode_rgb, left, image_format),
+        _encoder().submit(shards.encode_rgb, right, image_format),
+        _encoder().submit(lambda: shards.encode_u16(shards.quantize_depth(depth_m, DEPTH_SCALE))),
+        _encoder().submit(shards.encode_u16, conf_q),
+    ]
+    left_png, right_png, depth_png, conf_png = (j.result() for j in jobs)
+    return {
+        "sample_id": sid,
+        "source": "pseudo",
+        "scene_id": key,
+        "frame_index": int(index),
+        "width": W,
+        "height": H,
+        "left_image": shards.image_cell(left_png, f"{sid}_left.{ext}"),
+        "right_image": shards.image_cell(right_png, f"{sid}_right.{ext}"),
+        "left_depth": shards.image_cell(depth_png, f"{sid}_left_depth.png"),
+        "right_depth": None,
+        "depth_scale": DEPTH_SCALE,
+        "left_confidence": shards.image_cell(conf_png, f"{sid}_left_confidence.png"),
+        "right_confidence": None,
+        "confidence_scale": CONFIDENCE_SCALE,
+        "left_instances": None,
+        "right_instances": None,
+        "left_K": [float(x) for x in rect.K_left.ravel()],
+        "right_K": [float(x) for x in rect.K_right.ravel()],
+        "left_cam2world": [float(x) for x in np.eye(4).ravel()],
+        "right_cam2world": [float(x) for x in right_c2w.ravel()],
+        "baseline_m": float(rect.baseline_m),
+        "params": json.dumps(params, sort_keys=True),
+        "seed": 0,
+        "recipe_sha256": options_sha,
+        "labeler": identity,
+        "source_video": relpath,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class _Run:
+    """The output directory's state: options, finished recordings and their part shards."""
+
+    def __init__(self, out: Path, options_sha: str, options_text: str, overwrite: bool):
+        self.out, self.sha = out, options_sha
+        self.state_path = out / STATE_FILE
+        self.parts = out / PARTS_DIR
+        if overwrite:
+            for p in (self.state_path, out / MANIFEST, out / "README.md", out / "preview.png"):
+                p.unlink(missing_ok=True)
+            for d in (self.parts, out / "data"):
+                if d.is_dir():
+                    shutil.rmtree(d)
+        man = out / MANIFEST
+        if man.exists():
+            try:
+                source = json.loads(man.read_text()).get("source")
+            except (OSError, json.JSONDecodeError) as err:
+                raise DatasetError(man, f"unreadable ({err}); use --overwrite to start again") from err
+            if source != "pseudo":
+                raise DatasetError(out, f"holds a {source} dataset; use another --out")
+        if self.state_path.exists():
+            try:
+                self.state = json.loads(self.state_path.read_text())
+            except (OSError, json.JSONDecodeError) as err:
+                raise DatasetError(self.state_path, f"unreadable ({err}); use --overwrite to start again") from err
+            if self.state.get("options_sha256") != options_sha:
+                raise DatasetError(
+                    out,
+                    f"holds pseudo-labels made with other options (sha256 "
+                    f"{str(self.state.get('options_sha256'))[:12]}…, these {options_sha[:12]}…); "
+                    f"use --overwrite or another --out",
+                )
+        else:
+            if any((out / "data").glob("*.parquet")):
+                raise DatasetError(out, "holds shards of an unknown dataset; use --overwrite or another --out")
+            self.state = {"options_sha256": options_sha, "options": options_text, "done": {}}
+        self.parts.mkdir(parents=True, exist_ok=True)
+        for tmp in self.parts.glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
+
+    @property
+    def done(self) -> dict[str, Any]:
+        return self.state["done"]
+
+    def finish(self, key: str, record: dict[str, Any]) -> None:
+        self.done[key] = record
+        _atomic_write(self.state_path, json.dumps(self.state, indent=1))
+
+
+def _calibration_for(opened: OpenedSource, root: Path, opts: PseudolabelOptions) -> StereoCalibration:
+    W, H = opened.size
+    if opts.assume_rectified:
+        cx = (W - 1) / 2 if opts.cx is None else opts.cx
+        cy = (H - 1) / 2 if opts.cy is None else opts.cy
+        return rectified_calibration(opts.fx, opts.baseline_m, cx, cy, opts.fy, image_size=None)
+    if opts.calibration is not None:
+        return load_calibration(opts.calibration, opts.calibration_units, opts.baseline_m)
+    calib = find_calibration(opened.source.path, root, opts.calibration_units, opts.baseline_m)
+    if calib is None:
+        raise CalibrationError(
+            opened.source.path,
+            "no calibration found beside it or in its parent folders; pass "
+            "--calibration FILE, or --assume-rectified --fx F --baseline-m B",
+        )
+    return calib
+
+
+def _build_labeler(opts: PseudolabelOptions) -> labelers.Labeler:
+    cls = labelers.get(opts.labeler)
+    kwargs = dict(opts.labeler_options)
+    accepted = inspect.signature(cls.__init__).parameters
+    for name, value in (
+        ("min_depth_m", opts.min_depth_m),
+        ("max_depth_m", opts.max_depth_m),
+        ("checkpoint", opts.checkpoint),
+        ("device", opts.device),
+    ):
+        if name in accepted and name not in kwargs and (value is not None or name != "checkpoint"):
+            kwargs[name] = value
+    if opts.checkpoint is not None and "checkpoint" not in accepted:
+        raise RecipeError("--checkpoint", opts.checkpoint, f"the {opts.labeler} labeler takes no checkpoint")
+    return labelers.create(opts.labeler, **kwargs)
+
+
+def pseudolabel_dataset(
+    inputs: str | Path | list[str | Path],
+    out: str | Path,
+    *,
+    labeler: str = "sgbm",
+    checkpoint: str | Path | None = None,
+    on_bad_files: str = "raise",
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+    labeler_instance: labelers.Labeler | None = None,
+    **options: Any,
+) -> dict[str, Any]:
+    """Pseudo-label every recording under ``inputs`` into the dataset directory ``out``.
+
+    ``options`` are the fields of :class:`PseudolabelOptions` (layout, calibration,
+    calibration_units, assume_rectified, fx, fy, cx, cy, baseline_m, every, per_second, start,
+    max_frames, min_sharpness, max_duplicate_diff, masks, min_confidence, confidence_quantile,
+    min_depth_m, max_depth_m, min_valid_fraction, frames_per_shard, split, image_format, device,
+    labeler_options). ``on_bad_files``: 'raise' stops at the first unreadable, truncated,
+    mismatched or uncalibrated recording with its error; 'skip' logs it, counts it and goes on.
+    ``labeler_instance`` replaces the named labeler by a ready one (tests, notebooks).
+    ``progress(n, total)`` is called with n = 0 once the recordings are checked (total =
+    candidate frames still to label) and with n = 1 after each candidate frame.
+
+    Returns {recordings, labelled, resumed, skipped, skipped_inputs, frames, rows, dropped,
+    finalized}. Raises Surgical3DError subclasses for user errors (RecipeError for options,
+    DatasetError for the directories, VideoError / CalibrationError for recordings).
+    """
+    out = Path(out)
+    if on_bad_files not in ON_BAD_FILES:
+        raise RecipeError("--on-bad-files", on_bad_files, f"must be one of {list(ON_BAD_FILES)}")
+    unknown = sorted(set(options) - {f.name for f in dataclasses.fields(PseudolabelOptions)})
+    if unknown:
+        raise TypeError(f"unknown pseudolabel options {unknown}")
+    if "masks" in options:
+        options["masks"] = tuple(options["masks"])
+    for name in ("calibration",):
+        if options.get(name) is not None:
+            options[name] = str(options[name])
+    opts = PseudolabelOptions(labeler=labeler, checkpoint=None if checkpoint is None else str(checkpoint), **options)
+    opts.validate()
+    layout = canonical_layout(opts.layout)
+    sources, root = discover_sources(inputs)
+    lab = labeler_instance if labeler_instance is not None else _build_labeler(opts)
+    text = opts.text() + f"labeler_identity = {json.dumps(lab.identity)}\n"
+    options_sha = hashlib.sha256(text.encode()).hexdigest()
+    out.mkdir(parents=True, exist_ok=True)
+    run = _Run(out, options_sha, text, overwrite)
+
+    skipped: list[dict[str, str]] = []
+
+    def bad(src_rel: str, err: Exception) -> None:
+        if on_bad_files == "raise":
+            raise err
+        log.warning("skipping %s: %s", src_rel, err)
+        skipped.append({"path": src_rel, "reason": str(err)})
+
+    resumed = [s for s in sources if s.key in run.done]
+    if resumed:
+        log.info("resuming: %d of %d recordings already labelled", len(resumed), len(sources))
+    plans: list[tuple[OpenedSource, StereoCalibration, Rectification, list[int]]] = []
+    for src in sources:
+        if src.key in run.done:
+            continue
+        try:
+            opened = open_source(src, layout if src.kind == "video" else None)
+            calib = _calibration_for(opened, root, opts)
+            rect = rectify_calibration(calib, opened.size)
+            idx = sample_indices(
+                opened.count,
+                opened.fps,
+                every=opts.every,
+                per_second=opts.per_second,
+                start=opts.start,
+                max_frames=opts.max_frames,
+                path=src.path,
+            )
+        except (VideoError, CalibrationError) as err:
+            bad(src.relpath, err)
+            continue
+        log.info(
+            "%s: %s, %d frames, %dx%d per eye, %d candidates",
+            src.relpath,
+            opened.layout,
+            opened.count,
+            *opened.size,
+            len(idx),
+        )
+        plans.append((opened, calib, rect, idx))
+    total = sum(len(p[3]) for p in plans)
+    if progress:
+        progress(0, total)
+    dropped = {"blurry": 0, "duplicate": 0, "few_valid_pixels": 0}
+    rows_written, labelled = 0, 0
+    for opened, calib, rect, idx in plans:
+        try:
+            record = _label_recording(opened, calib, rect, idx, lab, opts, run, options_sha, progress, total)
+        except VideoError as err:
+            for p in run.parts.glob(f"{opened.source.key}-*.parquet"):
+                p.unlink()
+            bad(opened.source.relpath, err)
+            continue
+        for k in dropped:
+            dropped[k] += record["stats"][k]
+        rows_written += record["stats"]["rows"]
+        labelled += 1
+        run.finish(opened.source.key, record)
+    manifest = finalize(out, run, skipped, opts)
+    return {
+        "recordings": len(sources),
+        "labelled": labelled,
+        "resumed": len(resumed),
+        "skipped": len(skipped),
+        "skipped_inputs": skipped,
+        "frames": total,
+        "rows": manifest["num_rows"],
+        "new_rows": rows_written,
+        "dropped": dropped,
+        "finalized": True,
+    }
+
+
+def _label_recording(
+    opened: OpenedSource,
+    calib: StereoCalibration,
+    rect: Rectification,
+    idx: list[int],
+    lab: labelers.Labeler,
+    opts: PseudolabelOptions,
+    run: _Run,
+    options_sha: str,
+    progress: Callable[[int, int], None] | None,
+    total: int,
+) -> dict[str, Any]:
+    src = opened.source
+    for p in run.parts.glob(f"{src.key}-*.parquet"):
+        p.unlink()  # an interrupted earlier attempt
+    stats = {"candidates": len(idx), "blurry": 0, "duplicate": 0, "few_valid_pixels": 0, "rows": 0}
+    parts: list[dict[str, Any]] = []
+    rows: list[dict[str, Any]] = []
+    last: np.ndarray | None = None
+    cal = calib.summary()
+    cal["rectified_R_left"] = rect.R_left.ravel().tolist()
+    labeler_params = lab.params()
+
+    def flush() -> None:
+        if rows:
+            path = run.parts / f"{src.key}-{len(parts):05d}.parquet"
+            entry = shards.write_shard(rows, path)
+            entry["part"] = path.name
+            parts.append(entry)
+            rows.clear()
+
+    for i, left_raw, right_raw in opened.frames(idx):
+        if progress:
+            progress(1, total)
+        sharp = sharpness(left_raw)
+        if sharp < opts.min_sharpness:
+            stats["blurry"] += 1
+            continue
+        thumb = thumbnail(left_raw)
+        if (
+            last is not None
+            and opts.max_duplicate_diff > 0
+            and float(np.abs(thumb - last).mean()) < opts.max_duplicate_diff
+        ):
+            stats["duplicate"] += 1
+            continue
+        last = thumb
+        left, right = rect.apply(left_raw, right_raw)
+        label, keep, thr, exclude = label_frame(left, right, rect, lab, opts)
+        kept = float(keep.mean())
+        if kept < opts.min_valid_fraction:
+            stats["few_valid_pixels"] += 1
+            log.debug(
+                "%s frame %d: keeps %.1f%% of pixels (< %.1f%%); dropped",
+                src.relpath,
+                i,
+                100 * kept,
+                100 * opts.min_valid_fraction,
+            )
+            continue
+        params = {
+            "frame_index": i,
+            "time_s": i / opened.fps if opened.fps else None,
+            "layout": opened.layout,
+            "sharpness": sharp,
+            "kept_fraction": kept,
+            "masked_fraction": float(exclude.mean()),
+            "threshold": thr,
+            "filter": {
+                "min_confidence": opts.min_confidence,
+                "confidence_quantile": opts.confidence_quantile,
+                "depth_range_m": [opts.min_depth_m, opts.max_depth_m],
+                "masks": list(opts.masks),
+                "min_valid_fraction": opts.min_valid_fraction,
+            },
+            "labeler": {"name": lab.name, "identity": lab.identity, "params": labeler_params, "stats": label.stats},
+            "calibration": cal,
+        }
+        depth = np.where(keep, label.depth_m, 0).astype(np.float32)
+        rows.append(
+            make_row(
+                src.key,
+                src.relpath,
+                i,
+                left,
+                right,
+                depth,
+                label.confidence,
+                rect,
+                lab.identity,
+                params,
+                options_sha,
+                opts.image_format,
+            )
+        )
+        stats["rows"] += 1
+        if len(rows) >= opts.frames_per_shard:
+            flush()
+    flush()
+    log.info(
+        "%s: %d candidates, %d blurry, %d duplicates, %d with too few valid pixels, %d rows",
+        src.relpath,
+        stats["candidates"],
+        stats["blurry"],
+        stats["duplicate"],
+        stats["few_valid_pixels"],
+        stats["rows"],
+    )
+    return {
+        "relpath": src.relpath,
+        "kind": src.kind,
+        "layout": opened.layout,
+        "frames": opened.count,
+        "size": list(opened.size),
+        "calibration": calib.source,
+        "baseline_m": rect.baseline_m,
+        "parts": parts,
+        "stats": stats,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Finalising
+
+
+def finalize(out: Path, run: _Run, skipped: list[dict[str, str]], opts: PseudolabelOptions) -> dict[str, Any]:
+    """Link the finished parts into ``data/`` under their final names; write manifest, card, preview."""
+    data = out / "data"
+    data.mkdir(exist_ok=True)
+    for p in data.glob("*.parquet"):
+        p.unlink()
+    parts = [(key, e) for key in sorted(run.done) for e in run.done[key]["parts"]]
+    n = len(parts)
+    entries = []
+    for j, (key, e) in enumerate(parts):
+        name = f"{opts.split}-{j:05d}-of-{n:05d}.parquet"
+        src = run.parts / e["part"]
+        try:
+            os.link(src, data / name)
+        except OSError:
+            shutil.copy2(src, data / name)
+        entries.append(
+            {
+                "file": f"data/{name}",
+                "split": opts.split,
+                "rows": e["rows"],
+                "bytes": e["bytes"],
+                "sha256": e["sha256"],
+                "source_video": run.done[key]["relpath"],
+            }
+        )
+    sizes = [tuple(r["size"]) for r in run.done.values() if r["stats"]["rows"]]
+    W, H = max(set(sizes), key=sizes.count) if sizes else (0, 0)
+    num_rows = sum(e["rows"] for e in entries)
+    manifest = {
+        "schema_version": SCHEMA_VERSION,
+        "created_by": shards.created_by(),
+        "source": "pseudo",
+        "recipe_sha256": run.sha,
+        "recipe": run.state["options"],
+        "num_rows": num_rows,
+        "width": W,
+        "height": H,
+        "depth_scale": DEPTH_SCALE,
+        "confidence_scale": CONFIDENCE_SCALE,
+        "splits": {opts.split: {"rows": num_rows, "shards": n}} if n else {},
+        "shards": entries,
+        "instances": {},
+        "recordings": {k: {kk: v for kk, v in r.items() if kk != "parts"} for k, r in sorted(run.done.items())},
+        "skipped_inputs": skipped,
+        "conventions": {
+            "units": "metres",
+            "camera_frame": "OpenCV (x right, y down, z forward); pixel centres at integer coordinates",
+            "depth": "z-depth of kept pixels; metres = value * depth_scale; 0 = no label",
+            "confidence": "full map; confidence = value * confidence_scale in [0, 1]; params.threshold was used",
+            "pose": "cam2world, 4x4 row-major; world = each frame's rectified left camera",
+            "pts3d": "both views in the left camera frame",
+        },
+    }
+    from .card import write_card, write_preview
+
+    _atomic_write(out / MANIFEST, json.dumps(manifest, indent=2))
+    if num_rows:
+        write_preview(out, out / "preview.png")
+    write_card(out, manifest)
+    if not num_rows:
+        log.warning("%s: no frame kept; lower --min-confidence or --min-valid-fraction", out)
+    return manifest
