@@ -66,7 +66,7 @@ def inner(args: argparse.Namespace) -> None:
             cams = stage_cameras(stage)
             scenes.append((scene, seg, cams))
     # Warm-up: the first render compiles shaders and uploads buffers.
-    for scene, seg, cams in scenes[:1]:
+    for scene, _seg, cams in scenes[:1]:
         for cam in cams.values():
             node = scene.add(pyrender.IntrinsicsCamera(cam["K"][0, 0], cam["K"][1, 1], cam["K"][0, 2] + 0.5,
                                                        cam["K"][1, 2] + 0.5, znear=cam["znear"], zfar=cam["zfar"]),

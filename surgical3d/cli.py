@@ -29,7 +29,9 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or 
 def _set_flags(debug: bool, quiet: bool) -> None:
     _STATE["debug"] = _STATE["debug"] or debug
     _STATE["quiet"] = _STATE["quiet"] or quiet
-    level = logging.DEBUG if _STATE["debug"] else (logging.WARNING if _STATE["quiet"] else logging.INFO)
+    # Progress bars and summary lines are the CLI's own output; library INFO logs would break the
+    # one-line error rule, so only warnings show unless --debug.
+    level = logging.DEBUG if _STATE["debug"] else (logging.ERROR if _STATE["quiet"] else logging.WARNING)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
     # PyOpenGL's notice about its optional accelerator module is noise for users.
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
@@ -116,6 +118,77 @@ def render(
             bar.close()
         done = "dataset complete" if res["finalized"] else "other shards still missing"
         typer.echo(f"{out}: {res['rendered']} shards rendered, {res['skipped']} already there; {done}", err=True)
+
+
+@app.command()
+def pseudolabel(
+    inputs: Annotated[list[Path], typer.Argument(help="Folders or videos of real stereo recordings.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory.")],
+    labeler: Annotated[str, typer.Option(help="sgbm (no weights) or geometry (needs --checkpoint).")] = "sgbm",
+    checkpoint: Annotated[Path | None, typer.Option(help="Geometry transformer checkpoint (.pth / .safetensors).")] = None,
+    device: Annotated[str, typer.Option(help="Model labelers: auto, cpu, cuda[:i].")] = "auto",
+    layout: Annotated[str, typer.Option(help="auto, stacked, side-by-side or interlaced (one-file videos).")] = "auto",
+    calibration: Annotated[
+        Path | None, typer.Option(help="Calibration for every recording (default: the one beside each).")
+    ] = None,
+    calibration_units: Annotated[str, typer.Option(help="Unit of T in calibration files: auto, mm, m.")] = "auto",
+    assume_rectified: Annotated[bool, typer.Option(help="Frames are rectified: use --fx and --baseline-m.")] = False,
+    fx: Annotated[float | None, typer.Option(help="Rectified focal length, px (with --assume-rectified).")] = None,
+    fy: Annotated[float | None, typer.Option(help="Default: --fx.")] = None,
+    cx: Annotated[float | None, typer.Option(help="Default: (W - 1) / 2.")] = None,
+    cy: Annotated[float | None, typer.Option(help="Default: (H - 1) / 2.")] = None,
+    baseline_m: Annotated[float | None, typer.Option("--baseline-m", help="Stereo baseline, metres.")] = None,
+    every: Annotated[int, typer.Option(help="Take every N-th frame.")] = 1,
+    per_second: Annotated[float | None, typer.Option(help="Or take this many frames per second.")] = None,
+    start: Annotated[int, typer.Option(help="First frame.")] = 0,
+    max_frames: Annotated[int | None, typer.Option(help="Candidate frames per recording.")] = None,
+    min_sharpness: Annotated[float, typer.Option(help="Skip frames with a lower variance of Laplacian.")] = 5.0,
+    max_duplicate_diff: Annotated[
+        float, typer.Option(help="Skip frames closer than this (grey levels) to the last one; 0: off.")
+    ] = 0.5,
+    mask: Annotated[
+        list[str] | None, typer.Option("--mask", help="Drop pixels: specular, instruments, none (repeatable).")
+    ] = None,
+    min_confidence: Annotated[float, typer.Option(help="Keep pixels with confidence >= this (0..1).")] = 0.5,
+    confidence_quantile: Annotated[
+        float | None, typer.Option(help="Also drop this per-frame quantile of the matched pixels.")
+    ] = None,
+    depth_range_m: Annotated[tuple[float, float], typer.Option(help="Kept depths, metres: MIN MAX.")] = (0.02, 0.25),
+    min_valid_fraction: Annotated[float, typer.Option(help="Drop frames keeping fewer pixels than this.")] = 0.3,
+    sgbm_right_pass: Annotated[str, typer.Option(help="sgbm consistency check: full or half resolution.")] = "full",
+    frames_per_shard: Annotated[int, typer.Option(help="Rows per Parquet shard.")] = 64,
+    split: Annotated[str, typer.Option(help="Split name of every row.")] = "train",
+    image_format: Annotated[str, typer.Option(help="png or jpeg for the RGB images.")] = "png",
+    on_bad_files: Annotated[str, typer.Option(help="raise: stop at a bad recording; skip: log, count, go on.")] = "raise",
+    overwrite: Annotated[bool, typer.Option(help="Delete this directory's pseudo-labels first.")] = False,
+    debug: Debug = False,
+    quiet: Quiet = False,
+) -> None:
+    """Pseudo-label real stereo videos into confidence-filtered shards (resumes per recording)."""
+    _set_flags(debug, quiet)
+    from .pseudolabel import pseudolabel_dataset
+
+    with _user_errors():
+        bar = _Progress("pseudolabel")
+        try:
+            res = pseudolabel_dataset(
+                list(inputs) if len(inputs) > 1 else inputs[0], out, labeler=labeler, checkpoint=checkpoint,
+                on_bad_files=on_bad_files, overwrite=overwrite, progress=bar, device=device, layout=layout,
+                calibration=calibration, calibration_units=calibration_units, assume_rectified=assume_rectified,
+                fx=fx, fy=fy, cx=cx, cy=cy, baseline_m=baseline_m, every=every, per_second=per_second,
+                start=start, max_frames=max_frames, min_sharpness=min_sharpness,
+                max_duplicate_diff=max_duplicate_diff,
+                masks=("specular",) if mask is None else tuple(m for m in mask if m != "none"),
+                min_confidence=min_confidence, confidence_quantile=confidence_quantile,
+                min_depth_m=depth_range_m[0], max_depth_m=depth_range_m[1], min_valid_fraction=min_valid_fraction,
+                frames_per_shard=frames_per_shard, split=split, image_format=image_format,
+                labeler_options={"right_pass": sgbm_right_pass} if labeler == "sgbm" else {},
+            )
+        finally:
+            bar.close()
+        skipped = f", {res['skipped']} bad recordings skipped" if res["skipped"] else ""
+        typer.echo(f"{out}: {res['labelled']} recordings labelled, {res['resumed']} already there{skipped}; "
+                   f"{res['rows']} pairs in the dataset", err=True)
 
 
 @app.command()

@@ -141,7 +141,8 @@ def render_row(recipe: Recipe, index: int, renderer, work_dir: Path, keep_usd: P
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(recipe_text: str, recipe_path: str, backend: str, single_thread_gl: bool) -> None:
+def _worker_init(recipe_text: str, recipe_path: str, overrides: tuple[str, ...], backend: str,
+                 single_thread_gl: bool) -> None:
     if single_thread_gl:
         # llvmpipe's own threads fight the other worker processes for the cores.
         os.environ.setdefault("LP_NUM_THREADS", "1")
@@ -149,7 +150,7 @@ def _worker_init(recipe_text: str, recipe_path: str, backend: str, single_thread
     from .render import StageRenderer, select_backend
 
     select_backend(backend)
-    recipe = loads_recipe(recipe_text, recipe_path)
+    recipe = loads_recipe(recipe_text, recipe_path, list(overrides))
     _WORKER["recipe"] = recipe
     _WORKER["renderer"] = StageRenderer(recipe.render.width, recipe.render.height, backend=backend)
 
@@ -183,7 +184,7 @@ def run_local(todo: list[ShardPlan], data_dir: Path, usd_dir: Path | None, init:
     """Render ``todo`` in this process (workers = 1) or a spawn pool of ``workers`` processes."""
     keep = str(usd_dir) if usd_dir else None
     if workers == 1 or len(todo) == 1:
-        _worker_init(*init[:3], False)
+        _worker_init(*init[:4], False)
         try:
             for p in todo:
                 _render_shard(p, str(data_dir), keep)
@@ -192,7 +193,7 @@ def run_local(todo: list[ShardPlan], data_dir: Path, usd_dir: Path | None, init:
             _WORKER.pop("renderer").close()
         return
     ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=(*init[:3], True)) as pool:
+    with ctx.Pool(min(workers, len(todo)), initializer=_worker_init, initargs=(*init[:4], True)) as pool:
         jobs = [pool.apply_async(_render_shard, (p, str(data_dir), keep)) for p in todo]
         for p, j in zip(todo, jobs, strict=True):
             j.get()
@@ -370,6 +371,7 @@ def render_dataset(
     (out / PARTS_DIR).mkdir(exist_ok=True)
     if not (out / RUN_FILE).exists():
         _atomic_write(out / RUN_FILE, json.dumps({"recipe_sha256": recipe.sha256, "recipe": recipe.text,
+                                                  "recipe_overrides": list(recipe.overrides),
                                                   "recipe_path": recipe.path}))
     _remove_stale_temporaries(out, data_dir, out / PARTS_DIR)
 
@@ -386,7 +388,7 @@ def render_dataset(
     if usd_dir:
         usd_dir.mkdir(exist_ok=True)
     backend = select_backend(recipe.render.backend)
-    init = (recipe.text, recipe.path, backend, workers > 1)
+    init = (recipe.text, recipe.path, recipe.overrides, backend, workers > 1)
 
     def on_done(p: ShardPlan) -> None:
         if progress:
@@ -430,7 +432,7 @@ def recipe_of(out: str | Path) -> Recipe:
         raise DatasetError(out, "not a surgical3d render directory (no .surgical3d-run.json)") from None
     except json.JSONDecodeError as err:
         raise DatasetError(run, f"unreadable: {err}") from err
-    recipe = loads_recipe(info["recipe"], info.get("recipe_path") or "<recipe>")
+    recipe = loads_recipe(info["recipe"], info.get("recipe_path") or "<recipe>", info.get("recipe_overrides", []))
     if recipe.sha256 != info["recipe_sha256"]:
         raise DatasetError(run, "its recipe text no longer hashes to its recipe_sha256 (surgical3d version change?)")
     return recipe
@@ -489,7 +491,8 @@ def finalize(out: Path, recipe: Recipe, plans: list[ShardPlan] | None = None) ->
         "created_by": shards.created_by(),
         "source": "synthetic",
         "recipe_sha256": recipe.sha256,
-        "recipe": recipe.text,
+        "recipe": recipe.display_text,
+        "recipe_overrides": list(recipe.overrides),
         "num_rows": sum(e["rows"] for e in entries),
         "width": recipe.render.width,
         "height": recipe.render.height,

@@ -34,8 +34,8 @@ def run_ray(todo: list[ShardPlan], data_dir: Path, usd_dir: Path | None, init: t
     is limited to one thread so tasks do not oversubscribe their node."""
     import ray
 
-    recipe_text, recipe_path, backend, _ = init
-    task_init = (recipe_text, recipe_path, backend, True)
+    recipe_text, recipe_path, overrides, backend, _ = init
+    task_init = (recipe_text, recipe_path, overrides, backend, True)
     env = {"env_vars": {"LP_NUM_THREADS": "1", "PYOPENGL_PLATFORM": backend}}
     started_here = not ray.is_initialized()
     if started_here:

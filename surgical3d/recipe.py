@@ -97,16 +97,12 @@ def _parse_dist(key: str, value: Any) -> Dist:
     if len(kinds) != 1:
         raise RecipeError(key, value, f"a distribution table needs exactly one of {list(DIST_KINDS)}")
     kind = kinds[0]
-    allowed = {kind} | ({"low", "high"} if kind == "normal" else set()) | (
-        {"weights"} if kind == "choice" else set()
-    )
+    allowed = {kind} | ({"low", "high"} if kind == "normal" else set()) | ({"weights"} if kind == "choice" else set())
     for extra in value:
         if extra not in allowed:
             raise RecipeError(f"{key}.{extra}", value[extra], f"unknown key (allowed: {sorted(allowed)})")
     raw = value[kind]
-    if not isinstance(raw, list) or not all(
-        isinstance(v, int | float) and not isinstance(v, bool) for v in raw
-    ):
+    if not isinstance(raw, list) or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in raw):
         raise RecipeError(f"{key}.{kind}", raw, "expected a list of numbers")
     args = tuple(float(v) for v in raw)
     if kind in ("uniform", "loguniform", "normal") and len(args) != 2:
@@ -201,18 +197,33 @@ class RenderConfig:
 
 @dataclass(frozen=True)
 class CameraConfig:
-    """``[scene.camera]``: the stereo endoscope's intrinsics, baseline and pose."""
+    """``[scene.camera]``: the stereo endoscope's intrinsics, baseline, pose and scope.
+
+    Images are rendered undistorted (pinhole); ``distortion_k1`` / ``distortion_k2`` are drawn
+    and stored in ``params`` only, for users who distort the pairs themselves (raw-mode
+    augmentation), so the stored depth, K and poses always agree with the pixels."""
 
     hfov_deg: Dist = Dist("uniform", (55.0, 75.0))  # horizontal field of view of the left eye
     fy_over_fx: Dist = Dist("uniform", (0.998, 1.002))
     cx_offset: Dist = Dist("uniform", (-0.05, 0.05))  # principal point shift, fraction of width
     cy_offset: Dist = Dist("uniform", (-0.02, 0.02))  # fraction of height
-    right_fx_ratio: Dist = Dist.constant(1.0)  # right fx / left fx (a rectified rig: 1)
+    right_fx_ratio: Dist = Dist.constant(1.0)  # right fx / left fx (and fy; a rectified rig: 1)
+    right_cx_delta_px: Dist = Dist.constant(0.0)  # right cx - left cx, pixels
+    right_cy_delta_px: Dist = Dist.constant(0.0)  # right cy - left cy, pixels (vertical misalignment)
     baseline_m: Dist = Dist("uniform", (0.0035, 0.0065))
+    residual_rotation_deg: Dist = Dist.constant(0.0)  # right eye's residual rotation, drawn per axis
+    convergence_deg: Dist = Dist.constant(0.0)  # toe-in: angle between the optical axes
+    scope_angle_deg: Dist = Dist.constant(0.0)  # 0 or 30: optical axis vs scope shaft
     working_distance_m: Dist = Dist("loguniform", (0.04, 0.12))  # lens to look-at point
+    working_distance_tail_fraction: float = 0.0  # share of samples drawn from the tail instead
+    working_distance_tail_m: Dist = Dist("uniform", (0.15, 0.25))
     view_angle_deg: Dist = Dist("uniform", (0.0, 40.0))  # optical axis vs tissue normal
     azimuth_deg: Dist = Dist("uniform", (0.0, 360.0))  # direction the scope comes from
     roll_deg: Dist = Dist("uniform", (-30.0, 30.0))
+    distortion_k1: Dist = Dist.constant(0.0)  # stored only (see above)
+    distortion_k2: Dist = Dist.constant(0.0)
+    min_tissue_fraction: float = 0.5  # a view showing less tissue than this is redrawn
+    max_instrument_fraction: float = 0.5  # ... or more instrument than this
 
     def validate(self) -> None:
         _check_range("scene.camera.hfov_deg", self.hfov_deg, 1.0, 170.0, "must lie in [1, 170] degrees")
@@ -220,32 +231,53 @@ class CameraConfig:
         _check_range("scene.camera.cx_offset", self.cx_offset, -0.4, 0.4, "must lie in [-0.4, 0.4]")
         _check_range("scene.camera.cy_offset", self.cy_offset, -0.4, 0.4, "must lie in [-0.4, 0.4]")
         _check_range("scene.camera.right_fx_ratio", self.right_fx_ratio, 0.5, 2.0, "must lie in [0.5, 2]")
+        _check_range(
+            "scene.camera.right_cx_delta_px", self.right_cx_delta_px, -500.0, 500.0, "must lie in [-500, 500] px"
+        )
+        _check_range(
+            "scene.camera.right_cy_delta_px", self.right_cy_delta_px, -500.0, 500.0, "must lie in [-500, 500] px"
+        )
         _check_range("scene.camera.baseline_m", self.baseline_m, 0.0, 0.1, "must lie in [0, 0.1] m")
         _check_range(
-            "scene.camera.working_distance_m", self.working_distance_m, 1e-3, 0.6, "must lie in [0.001, 0.6] m"
+            "scene.camera.residual_rotation_deg", self.residual_rotation_deg, -5.0, 5.0, "must lie in [-5, 5] degrees"
         )
+        _check_range("scene.camera.convergence_deg", self.convergence_deg, -10.0, 10.0, "must lie in [-10, 10] degrees")
+        _check_range("scene.camera.scope_angle_deg", self.scope_angle_deg, 0.0, 70.0, "must lie in [0, 70] degrees")
+        for name in ("working_distance_m", "working_distance_tail_m"):
+            _check_range(f"scene.camera.{name}", getattr(self, name), 1e-3, 0.6, "must lie in [0.001, 0.6] m")
         _check_range("scene.camera.view_angle_deg", self.view_angle_deg, 0.0, 89.0, "must lie in [0, 89]")
+        _check_range("scene.camera.distortion_k1", self.distortion_k1, -1.0, 1.0, "must lie in [-1, 1]")
+        _check_range("scene.camera.distortion_k2", self.distortion_k2, -1.0, 1.0, "must lie in [-1, 1]")
+        for name in ("working_distance_tail_fraction", "min_tissue_fraction", "max_instrument_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise RecipeError(f"scene.camera.{name}", getattr(self, name), "must lie in [0, 1]")
 
 
 @dataclass(frozen=True)
 class LightConfig:
-    """``[scene.light]``: the endoscope light at the lens (a spot light along the optical axis)."""
+    """``[scene.light]``: the endoscope light at the lens (a spot light along the optical axis,
+    inverse-square falloff), optional fill lights (other ports' light, scattered light)."""
 
-    intensity: Dist = Dist("loguniform", (0.02, 0.06))  # candela (inverse-square falloff)
+    intensity: Dist = Dist("loguniform", (0.02, 0.06))  # candela per m² of working distance
     exposure_ev: Dist = Dist("uniform", (-0.5, 0.5))  # stops applied to intensity
     cone_angle_deg: Dist = Dist("uniform", (45.0, 70.0))  # half-angle of the cone
     softness: Dist = Dist("uniform", (0.3, 0.8))  # fraction of the cone that falls off
     offset_m: Dist = Dist("uniform", (0.001, 0.004))  # light beside the lens, along camera +y
     color_temperature_k: Dist = Dist("uniform", (4500.0, 6500.0))
     ambient: Dist = Dist.constant(0.0)  # fill light, fraction of white
+    fill_count: Dist = Dist.constant(0.0)  # point lights 3-10 cm from the lens (rounded)
+    fill_intensity: Dist = Dist("uniform", (0.05, 0.3))  # each, relative to the endoscope light
 
     def validate(self) -> None:
         _check_range("scene.light.intensity", self.intensity, 0.0, 1e6, "must be >= 0")
         _check_range("scene.light.cone_angle_deg", self.cone_angle_deg, 1.0, 89.0, "must lie in [1, 89]")
         _check_range("scene.light.softness", self.softness, 0.0, 1.0, "must lie in [0, 1]")
-        _check_range("scene.light.color_temperature_k", self.color_temperature_k, 1000.0, 40000.0,
-                     "must lie in [1000, 40000] K")
+        _check_range(
+            "scene.light.color_temperature_k", self.color_temperature_k, 1000.0, 40000.0, "must lie in [1000, 40000] K"
+        )
         _check_range("scene.light.ambient", self.ambient, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range("scene.light.fill_count", self.fill_count, 0.0, 8.0, "must lie in [0, 8]")
+        _check_range("scene.light.fill_intensity", self.fill_intensity, 0.0, 10.0, "must lie in [0, 10]")
 
 
 @dataclass(frozen=True)
@@ -253,7 +285,11 @@ class AssetConfig:
     """``[[scene.assets]]``: one kind of object placed in the scene.
 
     ``kind`` names a procedural generator (see :mod:`surgical3d.assets`) or ``mesh`` for a user
-    file (OBJ / PLY / STL / GLB / USD) given by ``path`` with its ``units``.
+    file (OBJ / PLY / STL / OFF / GLB / glTF / USD) given by ``path`` with its ``units``.
+    ``placement``: ``surface`` rests it on the tissue bed within ``spread_m`` of the centre (or
+    at the centre, ``center``); ``near_target`` puts it in view: instruments enter from the
+    image border with the tip near the tissue, other objects lie on the tissue in view.
+    Texture pattern strengths left unset use the organ type's profile.
     """
 
     kind: str = ""
@@ -262,12 +298,23 @@ class AssetConfig:
     scale: Dist = Dist("uniform", (0.9, 1.1))  # relative size
     path: str = ""  # for kind = "mesh": file, relative to the recipe
     units: str = "m"  # units of the file: m | cm | mm
-    placement: str = "surface"  # surface: resting on the tissue bed; "near_target": in view
+    up_axis: str = "auto"  # for kind = "mesh": auto | x | y | z
+    placement: str = "surface"  # surface | center | near_target
+    spread_m: float = 0.05  # surface placement: x and y drawn in [-spread, spread]
     albedo: tuple[tuple[float, float], ...] = ()  # linear RGB ranges [[r0,r1],[g0,g1],[b0,b1]]
-    roughness: Dist = Dist("uniform", (0.3, 0.7))
+    roughness: Dist = Dist("uniform", (0.3, 0.7))  # base GGX roughness
+    wetness: Dist = Dist.constant(0.0)  # clear-coat weight: roughness -> lerp(roughness, coat, wetness)
+    coat_roughness: Dist = Dist("uniform", (0.02, 0.15))
+    deformation: Dist = Dist.constant(1.0)  # multiplies the shape noise
+    mottling: Dist | None = None  # texture patterns in [0, 1]
+    vessels: Dist | None = None
+    fat: Dist | None = None
+    texture_size: int = 0  # texels (0: the organ's default)
+    jaw_deg: Dist = Dist("uniform", (0.0, 60.0))  # instruments: jaw opening (capped per tool)
+    wrist_deg: Dist = Dist("uniform", (-30.0, 30.0))  # instruments: wrist pitch and yaw, each
 
     def validate(self, key: str) -> None:
-        from .assets import GENERATORS  # late: assets imports trimesh
+        from .assets import GENERATORS, UP_AXES  # late: assets imports trimesh
 
         if self.kind != "mesh" and self.kind not in GENERATORS:
             raise RecipeError(f"{key}.kind", self.kind, f"unknown asset kind (known: {sorted([*GENERATORS, 'mesh'])})")
@@ -275,18 +322,31 @@ class AssetConfig:
             raise RecipeError(f"{key}.path", self.path, "kind = 'mesh' needs a path")
         if self.units not in UNITS_M:
             raise RecipeError(f"{key}.units", self.units, f"must be one of {list(UNITS_M)}")
-        if self.placement not in ("surface", "near_target"):
-            raise RecipeError(f"{key}.placement", self.placement, "must be 'surface' or 'near_target'")
+        if self.up_axis not in UP_AXES:
+            raise RecipeError(f"{key}.up_axis", self.up_axis, f"must be one of {list(UP_AXES)}")
+        if self.placement not in PLACEMENTS:
+            raise RecipeError(f"{key}.placement", self.placement, f"must be one of {list(PLACEMENTS)}")
+        if not 0.0 <= self.spread_m <= 0.5:
+            raise RecipeError(f"{key}.spread_m", self.spread_m, "must lie in [0, 0.5] m")
+        if not 0 <= self.texture_size <= 4096:
+            raise RecipeError(f"{key}.texture_size", self.texture_size, "must lie in [0, 4096]")
         _check_range(f"{key}.count", self.count, 0.0, 64.0, "must lie in [0, 64]")
         _check_range(f"{key}.scale", self.scale, 1e-3, 1e3, "must lie in [0.001, 1000]")
-        _check_range(f"{key}.roughness", self.roughness, 0.0, 1.0, "must lie in [0, 1]")
+        for name in ("roughness", "wetness", "coat_roughness", "mottling", "vessels", "fat"):
+            d = getattr(self, name)
+            if d is not None:
+                _check_range(f"{key}.{name}", d, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range(f"{key}.deformation", self.deformation, 0.0, 5.0, "must lie in [0, 5]")
+        _check_range(f"{key}.jaw_deg", self.jaw_deg, -20.0, 80.0, "must lie in [-20, 80] degrees")
+        _check_range(f"{key}.wrist_deg", self.wrist_deg, -90.0, 90.0, "must lie in [-90, 90] degrees")
         if self.albedo:
             if len(self.albedo) != 3 or any(len(r) != 2 for r in self.albedo):
                 raise RecipeError(f"{key}.albedo", [list(r) for r in self.albedo], "expected [[r0,r1],[g0,g1],[b0,b1]]")
             for lo, hi in self.albedo:
                 if not 0 <= lo <= hi <= 1:
-                    raise RecipeError(f"{key}.albedo", [list(r) for r in self.albedo],
-                                      "each range needs 0 <= low <= high <= 1")
+                    raise RecipeError(
+                        f"{key}.albedo", [list(r) for r in self.albedo], "each range needs 0 <= low <= high <= 1"
+                    )
 
     @property
     def class_name(self) -> str:
@@ -294,6 +354,7 @@ class AssetConfig:
         return self.name or self.kind
 
 
+PLACEMENTS = ("surface", "center", "near_target")
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 
@@ -323,14 +384,35 @@ class SceneConfig:
 
 @dataclass(frozen=True)
 class EffectsConfig:
-    """``[scene.effects]``: endoscope artefacts applied to RGB only (never to depth)."""
+    """``[scene.effects]``: endoscope artefacts applied to RGB only (never to depth). Pixel
+    sizes are at the render's resolution. ``*_fraction`` is the share of samples that get the
+    artefact (its strength is drawn for every sample and stored; 0 when off). Blood is a stain
+    on the tissue textures (the same in both eyes, no geometry)."""
 
     vignetting: Dist = Dist("uniform", (0.2, 0.5))  # edge darkening, 0 = none
     noise_std: Dist = Dist("uniform", (0.0, 0.01))  # Gaussian sensor noise, fraction of 255
+    motion_blur_px: Dist = Dist.constant(0.0)  # length of the linear blur
+    defocus_px: Dist = Dist.constant(0.0)  # radius of the disk blur
+    smoke_fraction: float = 0.0
+    smoke_density: Dist = Dist("uniform", (0.05, 0.5))  # opacity of the haze
+    blood_fraction: float = 0.0
+    blood_coverage: Dist = Dist("uniform", (0.02, 0.15))  # share of each tissue texture stained
+    specular_bloom: Dist = Dist.constant(0.0)  # glow around saturated highlights, 0 = none
+    compression_fraction: float = 0.0
+    compression_quality: Dist = Dist("uniform", (40.0, 90.0))  # JPEG quality of the re-encoding
 
     def validate(self) -> None:
         _check_range("scene.effects.vignetting", self.vignetting, 0.0, 1.0, "must lie in [0, 1]")
         _check_range("scene.effects.noise_std", self.noise_std, 0.0, 0.5, "must lie in [0, 0.5]")
+        _check_range("scene.effects.motion_blur_px", self.motion_blur_px, 0.0, 100.0, "must lie in [0, 100]")
+        _check_range("scene.effects.defocus_px", self.defocus_px, 0.0, 50.0, "must lie in [0, 50]")
+        _check_range("scene.effects.smoke_density", self.smoke_density, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range("scene.effects.blood_coverage", self.blood_coverage, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range("scene.effects.specular_bloom", self.specular_bloom, 0.0, 5.0, "must lie in [0, 5]")
+        _check_range("scene.effects.compression_quality", self.compression_quality, 1.0, 100.0, "must lie in [1, 100]")
+        for name in ("smoke_fraction", "blood_fraction", "compression_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise RecipeError(f"scene.effects.{name}", getattr(self, name), "must lie in [0, 1]")
 
 
 @dataclass(frozen=True)
@@ -340,12 +422,20 @@ class Recipe:
     render: RenderConfig = field(default_factory=RenderConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
     text: str = ""
+    overrides: tuple[str, ...] = ()  # --set key=value items applied on top of ``text``
     path: str = ""
 
     @property
     def sha256(self) -> str:
         """Identity of the dataset this recipe makes: hash of its canonical resolved form."""
         return hashlib.sha256(canonical_repr(self).encode()).hexdigest()
+
+    @property
+    def display_text(self) -> str:
+        """The TOML with the overrides appended as comments (for manifests and cards)."""
+        if not self.overrides:
+            return self.text
+        return self.text.rstrip("\n") + "\n\n# overrides\n" + "".join(f"# --set {o}\n" for o in self.overrides)
 
     def asset_dir(self) -> Path:
         """Folder that relative asset paths are resolved against."""
@@ -357,8 +447,11 @@ def canonical_repr(recipe: Recipe) -> str:
 
     def conv(obj: Any) -> Any:
         if dataclasses.is_dataclass(obj):
-            return {f.name: conv(getattr(obj, f.name)) for f in dataclasses.fields(obj)
-                    if not isinstance(obj, Recipe) or f.name not in ("text", "path")}
+            return {
+                f.name: conv(getattr(obj, f.name))
+                for f in dataclasses.fields(obj)
+                if not isinstance(obj, Recipe) or f.name not in ("text", "path", "overrides")
+            }
         if isinstance(obj, dict):
             return {k: conv(v) for k, v in sorted(obj.items())}
         if isinstance(obj, tuple | list):
@@ -378,7 +471,7 @@ def _build(cls: type, data: Any, key: str) -> Any:
     if not isinstance(data, dict):
         raise RecipeError(key or "<root>", data, "expected a table")
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if cls is not Recipe or f.name not in ("text", "path")}
+    names = {f.name for f in dataclasses.fields(cls) if cls is not Recipe or f.name not in ("text", "path", "overrides")}
     kwargs: dict[str, Any] = {}
     for k, v in data.items():
         sub = f"{key}.{k}" if key else k
@@ -425,7 +518,10 @@ def _convert(tp: Any, v: Any, key: str) -> Any:
             raise RecipeError(key, v, f"expected a list of {len(args)}")
         return tuple(_convert(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v, strict=True)))
     if origin in (typing.Union, types.UnionType):
-        raise AssertionError(f"union fields unsupported: {key}")
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) != 1:
+            raise AssertionError(f"union fields unsupported: {key}")
+        return _convert(args[0], v, key)  # X | None: TOML has no null, so a value is an X
     raise AssertionError(f"unsupported field type {tp!r} at {key}")
 
 
@@ -476,9 +572,7 @@ def loads_recipe(text: str, path: str | Path = "<string>", overrides: list[str] 
         recipe.scene.validate()
     except RecipeError as err:
         raise err.with_path(path) from None
-    if overrides:
-        text = text.rstrip("\n") + "\n\n# overrides\n" + "".join(f"# --set {o}\n" for o in overrides)
-    recipe = dataclasses.replace(recipe, text=text, path=str(path))
+    recipe = dataclasses.replace(recipe, text=text, path=str(path), overrides=tuple(overrides or ()))
     _check_asset_files(recipe)
     return recipe
 
@@ -490,4 +584,6 @@ def _check_asset_files(recipe: Recipe) -> None:
     for a in recipe.scene.assets:
         if a.kind == "mesh":
             p = Path(a.path)
-            load_mesh(p if p.is_absolute() else recipe.asset_dir() / p, UNITS_M[a.units], (0.5, 0.5, 0.5), 0.5)
+            load_mesh(
+                p if p.is_absolute() else recipe.asset_dir() / p, UNITS_M[a.units], (0.5, 0.5, 0.5), 0.5, a.up_axis
+            )

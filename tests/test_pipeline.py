@@ -206,3 +206,25 @@ def test_missing_recipe_file_is_one_line(tmp_path):
     res = _invoke("render", "--recipe", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"))
     assert res.exit_code == 2
     assert res.stderr.strip() == f"error: {tmp_path / 'nope.toml'}: <file> = '{tmp_path / 'nope.toml'}': cannot read recipe: No such file or directory"
+
+
+def test_set_overrides_reach_every_worker_and_the_rows(tmp_path):
+    out = tmp_path / "small"
+    res = _cli("-q", "render", "--recipe", str(QUICKSTART), "--out", str(out), "--workers", "2",
+               "--set", "render.width=64", "--set", "render.height=48", "--num-samples", "4",
+               "--set", "render.samples_per_shard=2")
+    assert res.returncode == 0, res.stderr
+    rows = [r for p in sorted((out / "data").glob("*.parquet")) for r in pq.read_table(p).to_pylist()]
+    assert len(rows) == 4 and {(r["width"], r["height"]) for r in rows} == {(64, 48)}
+    manifest = json.loads((out / "surgical3d.json").read_text())
+    assert manifest["recipe_overrides"] == ["render.width=64", "render.height=48", "render.samples_per_shard=2",
+                                            "render.num_samples=4"]
+    assert {r["recipe_sha256"] for r in rows} == {manifest["recipe_sha256"]}
+    # A rerun with the same overrides resumes; finalize rebuilds the same manifest from the run file.
+    assert "0 shards rendered" in _cli("render", "--recipe", str(QUICKSTART), "--out", str(out), "--set",
+                                      "render.width=64", "--set", "render.height=48", "--num-samples", "4",
+                                      "--set", "render.samples_per_shard=2").stderr
+    before = (out / "surgical3d.json").read_text()
+    (out / "surgical3d.json").unlink()
+    assert _cli("finalize", str(out)).returncode == 0
+    assert (out / "surgical3d.json").read_text() == before

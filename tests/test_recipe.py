@@ -59,7 +59,7 @@ def test_overrides_apply_and_are_recorded():
     r = loads_recipe(BASE, overrides=["render.width=128", "scene.camera.baseline_m={ uniform = [0.004, 0.005] }"])
     assert r.render.width == 128
     assert r.scene.camera.baseline_m == Dist("uniform", (0.004, 0.005))
-    assert "# --set render.width=128" in r.text
+    assert "# --set render.width=128" in r.display_text and r.overrides[0] == "render.width=128"
     assert r.sha256 != loads_recipe(BASE).sha256
     # Comments and layout do not change the dataset's identity; values do.
     assert loads_recipe("# a comment\n" + BASE).sha256 == loads_recipe(BASE).sha256
