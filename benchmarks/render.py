@@ -10,6 +10,8 @@ bare pyrender render calls for the same frames (scenes built beforehand, untimed
 Each configuration runs in its own process (the OpenGL platform is fixed per process).
 
     python benchmarks/render.py [--samples 8] [--backends egl,osmesa] [--sizes 640x480,...]
+    python benchmarks/render.py --recipe recipes/surgical3d.toml --sizes 1920x1080 --project 30000
+    python benchmarks/render.py --ray --sizes 640x480 --samples 24
 """
 
 from __future__ import annotations
@@ -46,9 +48,17 @@ def inner(args: argparse.Namespace) -> None:
     recipe = _recipe(args.size, args.samples, args.recipe)
     result: dict[str, float | str | int] = {"size": args.size, "backend": args.backend, "samples": args.samples}
     if args.workers:
+        if args.executor == "ray":
+            import ray
+
+            # A running cluster (as with --address auto): its start-up is not the executor's cost.
+            t = time.perf_counter()
+            ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False,
+                     runtime_env={"env_vars": {"LP_NUM_THREADS": "1", "PYOPENGL_PLATFORM": args.backend}})
+            result["ray_start_s"] = time.perf_counter() - t
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()
-            render_dataset(recipe, Path(tmp) / "ds", workers=args.workers)
+            render_dataset(recipe, Path(tmp) / "ds", workers=args.workers, executor=args.executor)
             result[f"pipeline_w{args.workers}_s"] = time.perf_counter() - t
         print(json.dumps(result))
         return
@@ -91,9 +101,9 @@ def inner(args: argparse.Namespace) -> None:
     print(json.dumps(result))
 
 
-def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str) -> dict:
+def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str, executor: str = "local") -> dict:
     cmd = [sys.executable, __file__, "--inner", "--size", size, "--backend", backend, "--samples",
-           str(args.samples), "--workers", str(workers), "--recipe", recipe]
+           str(args.samples), "--workers", str(workers), "--recipe", recipe, "--executor", executor]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr}")
@@ -106,10 +116,13 @@ def main() -> None:
     p.add_argument("--sizes", default="640x480,1280x720,1920x1080")
     p.add_argument("--backends", default="egl,osmesa")
     p.add_argument("--recipe", default="recipes/quickstart.toml")
+    p.add_argument("--project", type=int, default=0, help="also print the projected time for this many pairs")
     p.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--size", help=argparse.SUPPRESS)
     p.add_argument("--backend", help=argparse.SUPPRESS)
     p.add_argument("--workers", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--executor", default="local", help=argparse.SUPPRESS)
+    p.add_argument("--ray", action="store_true", help="also time the Ray executor (local 2-CPU cluster) vs --workers 2")
     args = p.parse_args()
     if args.inner:
         inner(args)
@@ -126,6 +139,14 @@ def main() -> None:
             print(f"{size:>10} {backend:>7} {n / w1:10.2f} {n / w2:10.2f} {n / bare['bare1_s']:13.2f} "
                   f"{n / bare['bare2_s']:13.2f} {w1 / bare['bare1_s']:8.2f} {w1 / bare['bare2_s']:8.2f}",
                   flush=True)
+            if args.ray:
+                r = _run(args, size, backend, 2, args.recipe, "ray")
+                print(f"{'':>10} {backend:>7} ray (2 CPUs, cluster already up): {n / r['pipeline_w2_s']:.2f} pairs/s, "
+                      f"ray / --workers 2 = {r['pipeline_w2_s'] / w2:.2f}x (cluster start-up {r['ray_start_s']:.1f} s "
+                      "not included)", flush=True)
+            if args.project:
+                print(f"{'':>10} {backend:>7} projected time for {args.project} pairs with 2 workers: "
+                      f"{args.project * w2 / n / 3600:.1f} h", flush=True)
 
 
 if __name__ == "__main__":

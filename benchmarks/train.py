@@ -122,6 +122,8 @@ def main() -> None:
     parser.add_argument("--iters", type=int, default=5, help="timed iterations (tiny)")
     parser.add_argument("--large-iters", type=int, default=2, help="timed iterations (ViT-L)")
     parser.add_argument("--skip-large", action="store_true", help="skip mast3r-vitl-512")
+    parser.add_argument("--finetune-steps", type=int, default=150,
+                        help="steps of the short tiny finetune on rendered shards (0: skip)")
     args = parser.parse_args()
     device = torch.device(args.device)
     torch.set_flush_denormal(True)  # denormals from random weights would distort CPU timings
@@ -150,6 +152,38 @@ def main() -> None:
             "mast3r-vitl-512 forward 512x384 batch 1",
             bench_forward(large, make_views(1, 384, 512, device), args.large_iters),
         )
+    if args.finetune_steps:
+        short_finetune(args.finetune_steps, args.device)
+
+
+def short_finetune(steps: int, device: str) -> None:
+    """Render 48 small pairs, finetune ``tiny`` on them, print held-out metrics before / after."""
+    import subprocess
+    import tempfile
+
+    from surgical3d.train.trainer import FinetuneConfig, finetune
+
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        sets = ["render.width=128", "render.height=96", "render.num_samples=48", "render.samples_per_shard=12",
+                "scene.camera.view_angle_deg={ uniform = [45.0, 60.0] }", "scene.camera.roll_deg=0.0",
+                "render.splits={ train = 0.75, val = 0.25 }"]
+        cmd = [sys.executable, "-m", "surgical3d.cli", "-q", "render", "--recipe",
+               str(root / "recipes" / "quickstart.toml"), "--out", str(data), "--workers", "2"]
+        for item in sets:
+            cmd += ["--set", item]
+        subprocess.run(cmd, check=True)
+        cfg = FinetuneConfig(data=[str(data)], out=str(Path(tmp) / "run"), resolution=(128, 96), steps=steps,
+                             eval_every=steps, checkpoint_every=steps, batch_size=4, lr=5e-4, warmup_steps=5,
+                             eval_batches=4, device=device)
+        start = time.perf_counter()
+        res = finetune(cfg, show_progress=False)
+        took = time.perf_counter() - start
+    b, a = res["before"], res["after"]
+    print(f"tiny finetune, {steps} steps at 128x96 batch 4 on 36 rendered pairs ({took:.0f} s); held-out 12 pairs:")
+    for k in ("eval_loss", "abs_rel", "delta1", "pts_err_m"):
+        print(f"  {k:10s} before {b[k]:.4f}  after {a[k]:.4f}")
 
 
 if __name__ == "__main__":
