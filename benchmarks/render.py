@@ -1,7 +1,8 @@
 """Render throughput: the whole pipeline against bare pyrender calls on the same frames.
 
 For the quickstart scene at 640x480, 1280x720 and 1920x1080 it prints stereo pairs/s of
-``render_dataset`` with 1 and 2 workers, and the ratio of the 1-worker pipeline time to the
+``render_dataset`` with 1 worker (steady state: after a warm-up run in the same process) and 2
+workers (cold: the pool's start-up included), and the ratio of the 1-worker pipeline time to the
 bare pyrender render calls for the same frames (scenes built beforehand, untimed):
 - ``bare1``: one default pyrender pass per eye (RGB + its MSAA depth, what a plain pyrender
   user gets);
@@ -57,6 +58,10 @@ def inner(args: argparse.Namespace) -> None:
                      runtime_env={"env_vars": {"LP_NUM_THREADS": "1", "PYOPENGL_PLATFORM": args.backend}})
             result["ray_start_s"] = time.perf_counter() - t
         with tempfile.TemporaryDirectory() as tmp:
+            if args.workers == 1:
+                # Warm up imports, the GL context and shader compilation (a one-off per process,
+                # nothing against 30,000 pairs), so the figure is the steady state.
+                render_dataset(_recipe(args.size, 2, args.recipe), Path(tmp) / "warm")
             t = time.perf_counter()
             render_dataset(recipe, Path(tmp) / "ds", workers=args.workers, executor=args.executor)
             result[f"pipeline_w{args.workers}_s"] = time.perf_counter() - t

@@ -45,14 +45,19 @@ def test_schedule_and_weight_decay_groups():
     assert any(names[id(p)].endswith("qkv.bias") for p in no_decay["params"])
 
 
-def test_short_run_lowers_held_out_loss_and_point_error(shards, tmp_path):
-    res = finetune(_cfg(shards, tmp_path / "run"), show_progress=False)
+def test_short_run_lowers_held_out_loss_abs_rel_and_point_error(shards, tmp_path):
+    # From random weights the tiny model predicts a near-constant depth, whose median-scaled
+    # AbsRel is the spread of the true depth: beating it means the model learned the geometry.
+    res = finetune(_cfg(shards, tmp_path / "run", steps=120, eval_every=60, checkpoint_every=60, lr=5e-4,
+                        resolution=(128, 96)), show_progress=False)
     before, after = res["before"], res["after"]
     assert after["eval_loss"] < 0.5 * before["eval_loss"]
     assert after["pts_err_m"] < 0.5 * before["pts_err_m"]
+    assert after["abs_rel"] < 0.9 * before["abs_rel"]
+    assert after["delta1"] > before["delta1"]
     with open(tmp_path / "run" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["step"] for r in rows if r["abs_rel"]] == ["0", "12", "24"]
+    assert [r["step"] for r in rows if r["abs_rel"]] == ["0", "60", "120"]
     assert (tmp_path / "run" / "checkpoint-last.pth").is_file()
 
 
@@ -84,11 +89,3 @@ def test_finetune_cli_errors_are_one_line(tmp_path):
     res = cli("finetune", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r"), "--resolution", "60x48")
     assert res.returncode == 2
     assert res.stderr.strip() == "error: --resolution = '60x48': width and height must be positive multiples of 16"
-
-
-@pytest.mark.slow
-def test_longer_run_lowers_abs_rel(shards, tmp_path):
-    res = finetune(_cfg(shards, tmp_path / "long", steps=300, eval_every=100, checkpoint_every=300, lr=5e-4,
-                        resolution=(128, 96), eval_batches=4), show_progress=False)
-    assert res["after"]["abs_rel"] < res["before"]["abs_rel"]
-    assert res["after"]["delta1"] > res["before"]["delta1"]
