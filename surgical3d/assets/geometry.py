@@ -35,16 +35,22 @@ class Part:
     role: str = "solid"
 
 
-def smooth_field(
-    rng: np.random.Generator, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
-) -> Callable[[np.ndarray], np.ndarray]:
-    """A smooth function f(p) on (N, 3) points in ~[-1, 1]^3, values in about [-1, 1]."""
+def _waves(rng: np.random.Generator, n_waves: int, freq: tuple[float, float]):
+    """The random sinusoids of a smooth field: unit directions (n, 3), frequencies, phases and
+    amplitudes summing to 1 (always the same draws from ``rng``)."""
     dirs = rng.normal(size=(n_waves, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     freqs = rng.uniform(freq[0], freq[1], size=n_waves)
     phases = rng.uniform(0, 2 * math.pi, size=n_waves)
     amps = rng.uniform(0.5, 1.0, size=n_waves)
-    amps /= amps.sum()
+    return dirs, freqs, phases, amps / amps.sum()
+
+
+def smooth_field(
+    rng: np.random.Generator, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
+) -> Callable[[np.ndarray], np.ndarray]:
+    """A smooth function f(p) on (N, 3) points in ~[-1, 1]^3, values in about [-1, 1]."""
+    dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
 
     def f(p: np.ndarray) -> np.ndarray:
         return np.sin(p @ (dirs * freqs[:, None]).T * math.pi + phases) @ amps
@@ -57,12 +63,7 @@ def smooth_field_grid(
 ) -> np.ndarray:
     """:func:`smooth_field` (same draws from ``rng``) evaluated on the (size, size) grid of
     points (u, v, 0), u along columns and v along rows in [-1, 1]; separable, so O(size²)."""
-    dirs = rng.normal(size=(n_waves, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    freqs = rng.uniform(freq[0], freq[1], size=n_waves)
-    phases = rng.uniform(0, 2 * math.pi, size=n_waves)
-    amps = rng.uniform(0.5, 1.0, size=n_waves)
-    amps /= amps.sum()
+    dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
     g = np.linspace(-1.0, 1.0, size)
     ku = dirs[:, 0] * freqs * math.pi
     kv = dirs[:, 1] * freqs * math.pi

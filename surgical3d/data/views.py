@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .geometry import CropResize, plan_crop, pointmap, resize_depth, resize_image, resize_nearest
+from .index import REQUIRED_COLUMNS
 
 #: DUSt3R's training ColorJitter(brightness, contrast, saturation, hue).
 DUST3R_JITTER = (0.5, 0.5, 0.5, 0.1)
@@ -54,22 +55,7 @@ class ViewOptions:
 
     def columns(self) -> list[str]:
         """The shard columns these views read."""
-        cols = [
-            "sample_id",
-            "source",
-            "scene_id",
-            "width",
-            "height",
-            "depth_scale",
-            "left_image",
-            "right_image",
-            "left_depth",
-            "right_depth",
-            "left_K",
-            "right_K",
-            "left_cam2world",
-            "right_cam2world",
-        ]
+        cols = list(REQUIRED_COLUMNS)
         if self.with_instances:
             cols += ["left_instances", "right_instances"]
         if self.with_confidence:
