@@ -158,3 +158,30 @@ def test_left_depth_reprojects_onto_right_depth_on_a_composed_scene(renderer_fac
                                                   L.instances, R.instances, tol_rel=1e-5)
             assert wrong.agree_fraction < 0.5
     assert checked > 50_000
+
+
+@pytest.mark.parametrize("backend", ["egl", "osmesa"])
+def test_both_backends_render_exact_depth(backend, tmp_path):
+    """The explicit backends, each in a fresh process (PyOpenGL fixes its platform at import)."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    script = f"""
+import sys, numpy as np
+sys.path.insert(0, {str(ROOT / "tests")!r})
+from helpers import make_sample, plane_part
+from surgical3d import stereo_rig
+from surgical3d.compose import build_stage
+from surgical3d.render import StageRenderer, select_backend
+assert select_backend({backend!r}) == {backend!r}
+K = stereo_rig.make_K(80.0, 80.5, 47.3, 35.6)
+s = make_sample([[plane_part([0, 0, 0.05], [0, 0, -1], size=0.2)]], K, np.eye(4), W=96, H=72)
+eyes = StageRenderer(96, 72, backend={backend!r}).render_stage(build_stage(s, {str(tmp_path)!r}))
+for e in eyes.values():
+    assert np.all(e.depth_m > 0) and np.abs(e.depth_m / 0.05 - 1).max() < 1e-5
+print("ok")
+"""
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and res.stdout.strip() == "ok", res.stderr
