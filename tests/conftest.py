@@ -55,3 +55,15 @@ def render_sample(renderer_factory, tmp_path):
         return stage, renderer_factory(sample.width, sample.height).render_stage(stage)
 
     return run
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny tensors gain nothing from intra-op threads, and on a busy 2-core machine the
+    OpenMP spin-waits made the model tests several times slower; restore the setting after."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

@@ -49,14 +49,7 @@ LISTINGS = {
 _LINE = re.compile(r"^(\S+)\t\[([\d, ]*)\]\tx(\d+)$")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors gain nothing from intra-op threads, and on a busy 2-core machine the
-    OpenMP spin-waits made this module several times slower; restore the setting after."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def parse_listing(path: Path) -> tuple[dict[str, tuple[int, ...]], dict[str, int]]:

@@ -25,14 +25,7 @@ class NotAllowListed:
     """A pickled object outside torch's weights-only allow-list."""
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors gain nothing from intra-op threads, and on a busy 2-core machine the
-    OpenMP spin-waits made this module several times slower; restore the setting after."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def make_views(batch: int = 1) -> tuple[dict, dict]:
