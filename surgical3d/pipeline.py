@@ -133,11 +133,6 @@ def encode_row(recipe: Recipe, sample, eyes) -> dict[str, Any]:
     return row
 
 
-def render_row(recipe: Recipe, index: int, renderer, work_dir: Path, keep_usd: Path | None = None) -> dict[str, Any]:
-    """Draw, compose, render and encode sample ``index`` as one shard row."""
-    return encode_row(recipe, *render_sample(recipe, index, renderer, work_dir, keep_usd))
-
-
 _WORKER: dict[str, Any] = {}
 
 

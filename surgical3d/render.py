@@ -21,7 +21,6 @@ import os
 import subprocess
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -372,17 +371,3 @@ class StageRenderer:
         inst = seg_rgb[..., 0].astype(np.uint16) | (seg_rgb[..., 1].astype(np.uint16) << 8)
         depth = np.asarray(depth, dtype=np.float32)
         return EyeRender(np.ascontiguousarray(rgb[..., :3]), depth, inst, K, cam["cam2world"])
-
-
-def render_stage_file(path: str | Path, backend: str = "auto") -> dict[str, EyeRender]:
-    """Open a .usda and render both eyes (a convenience for tests and notebooks)."""
-    from pxr import Usd
-
-    stage = Usd.Stage.Open(str(path))
-    if stage is None:
-        raise AssetError(path, "cannot open USD stage")
-    from .compose import stage_cameras
-
-    cam = stage_cameras(stage)["left"]
-    with StageRenderer(cam["width"], cam["height"], backend=backend) as r:
-        return r.render_stage(stage)
