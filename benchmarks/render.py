@@ -1,13 +1,13 @@
-"""Render throughput: the whole pipeline against bare pyrender calls on the same frames.
+"""Render throughput: the whole pipeline against bare render calls on the same frames.
 
 For the quickstart scene at 640x480, 1280x720 and 1920x1080 it prints stereo pairs/s of
 ``render_dataset`` with 1 worker (steady state: after a warm-up run in the same process) and 2
-workers (cold: the pool's start-up included), and the ratio of the 1-worker pipeline time to the
-bare pyrender render calls for the same frames (scenes built beforehand, untimed):
-- ``bare1``: one default pyrender pass per eye (RGB + its MSAA depth, what a plain pyrender
-  user gets);
-- ``bare2``: our two passes per eye (antialiased RGB + the single-sample SEG pass that gives
-  exact depth and instance ids).
+workers (cold: the pool's start-up included), and the ratio of the 1-worker pipeline time to
+bare render calls for the same frames (scenes built beforehand, untimed):
+- ``bare``: our renderer's calls (upload, the pass or passes the recipe's ``antialias`` asks
+  for, the reads of RGB, depth and ids);
+- ``pyrender``: pyrender's default pass per eye on the same meshes and lights (antialiased RGB
+  and its multisampled depth, what a plain pyrender user gets), for reference.
 Each configuration runs in its own process (the OpenGL platform is fixed per process).
 
     python benchmarks/render.py [--samples 8] [--backends egl,osmesa] [--sizes 640x480,...]
@@ -40,9 +40,9 @@ def _recipe(size: str, samples: int, recipe: str):
 def inner(args: argparse.Namespace) -> None:
     """One measurement in this process; prints one JSON line."""
     os.environ["PYOPENGL_PLATFORM"] = args.backend
-    from surgical3d.compose import build_stage, draw_sample
+    from surgical3d.compose import build_stage, draw_sample, stage_cameras
     from surgical3d.pipeline import render_dataset
-    from surgical3d.render import StageRenderer, _pyrender, select_backend, stage_to_scene
+    from surgical3d.render import StageRenderer, select_backend, stage_to_scene
     from surgical3d.stereo_rig import CV_TO_GL
 
     select_backend(args.backend)
@@ -67,43 +67,79 @@ def inner(args: argparse.Namespace) -> None:
             result[f"pipeline_w{args.workers}_s"] = time.perf_counter() - t
         print(json.dumps(result))
         return
-    pyrender = _pyrender()
     W, H = recipe.render.width, recipe.render.height
-    r = StageRenderer(W, H)
-    gl = r._r
+    r = StageRenderer(W, H, antialias=recipe.render.antialias)
     scenes = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.samples):
             stage = build_stage(draw_sample(recipe, i), Path(tmp))
-            from surgical3d.compose import stage_cameras
-
-            scene, seg = stage_to_scene(stage)
-            cams = stage_cameras(stage)
-            scenes.append((scene, seg, cams))
-    # Warm-up: the first render compiles shaders and uploads buffers.
-    for scene, _seg, cams in scenes[:1]:
+            scenes.append((stage_to_scene(stage), stage_cameras(stage)))
+    r.render_scene(*scenes[0])  # warm-up: shader compilation, framebuffers
+    t = time.perf_counter()
+    for scene, cams in scenes:
+        r.render_scene(scene, cams)
+    result["bare_s"] = time.perf_counter() - t
+    # For reference, what a plain pyrender user gets: its default pass per eye (antialiased RGB
+    # and the multisampled depth blit) on the same meshes and lights.
+    pyrender = _pyrender_module()
+    gl = pyrender.OffscreenRenderer(W, H)
+    pscenes = [(_pyrender_scene(pyrender, scene), cams) for scene, cams in scenes]
+    total = 0.0
+    for k, (scene, cams) in enumerate(pscenes):
         for cam in cams.values():
-            node = scene.add(pyrender.IntrinsicsCamera(cam["K"][0, 0], cam["K"][1, 1], cam["K"][0, 2] + 0.5,
-                                                       cam["K"][1, 2] + 0.5, znear=cam["znear"], zfar=cam["zfar"]),
+            K = cam["K"]
+            node = scene.add(pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5,
+                                                       znear=cam["znear"], zfar=cam["zfar"]),
                              pose=cam["cam2world"] @ CV_TO_GL)
+            t = time.perf_counter()
             gl.render(scene)
-            scene.remove_node(node)
-    for passes in (1, 2):
-        total = 0.0
-        for scene, seg, cams in scenes:
-            for cam in cams.values():
-                K = cam["K"]
-                node = scene.add(pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5,
-                                                           znear=cam["znear"], zfar=cam["zfar"]),
-                                 pose=cam["cam2world"] @ CV_TO_GL)
-                t = time.perf_counter()
-                gl.render(scene)
-                if passes == 2:
-                    gl.render(scene, pyrender.RenderFlags.SEG, seg)
+            if k:  # the first scene warms pyrender up
                 total += time.perf_counter() - t
-                scene.remove_node(node)
-        result[f"bare{passes}_s"] = total
+            scene.remove_node(node)
+    result["pyrender_s"] = total * len(pscenes) / max(len(pscenes) - 1, 1)
     print(json.dumps(result))
+
+
+def _pyrender_module():
+    import numpy as np
+
+    if not hasattr(np, "infty"):
+        np.infty = np.inf  # noqa: NPY201 - pyrender 0.1.45 still uses the alias numpy 2 removed
+    import pyrender
+
+    return pyrender
+
+
+def _pyrender_scene(pyrender, scene):
+    """The same meshes and lights as a pyrender scene (its own PBR shader, spot cone only)."""
+    import numpy as np
+
+    out = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=scene.ambient)
+    for m in scene.meshes:
+        tex = None if m.material.texture is None else pyrender.Texture(source=m.material.texture, source_channels="RGB")
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*m.material.base_color, 1.0], baseColorTexture=tex,
+                                                 metallicFactor=m.material.metallic,
+                                                 roughnessFactor=m.material.roughness)
+        prim = pyrender.Primitive(positions=m.positions, normals=m.normals, texcoord_0=m.uv, indices=m.indices,
+                                  material=mat, mode=pyrender.constants.GLTF.TRIANGLES)
+        out.add(pyrender.Mesh([prim]), pose=m.model)
+    for lt in scene.lights:
+        pose = np.eye(4)
+        z = -np.asarray(lt.direction) / np.linalg.norm(lt.direction)
+        x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        pose[:3, :3] = np.c_[x, np.cross(z, x), z]
+        pose[:3, 3] = lt.position
+        peak = float(np.max(lt.radiance))
+        color = np.asarray(lt.radiance) / max(peak, 1e-12)
+        if lt.cos_outer > -1.5:
+            outer = float(np.arccos(lt.cos_outer))
+            light = pyrender.SpotLight(color=color, intensity=peak, innerConeAngle=float(np.arccos(lt.cos_inner)),
+                                       outerConeAngle=min(outer, np.pi / 2 - 1e-3))
+        else:
+            light = pyrender.PointLight(color=color, intensity=peak)
+        out.add(light, pose=pose)
+    return out
 
 
 def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str, executor: str = "local") -> dict:
@@ -133,16 +169,16 @@ def main() -> None:
         inner(args)
         return
     print(f"recipe {args.recipe}, {args.samples} stereo pairs per measurement, {os.cpu_count()} CPUs")
-    print(f"{'size':>10} {'backend':>7} {'w1 pairs/s':>10} {'w2 pairs/s':>10} {'bare1 pairs/s':>13} "
-          f"{'bare2 pairs/s':>13} {'w1/bare1':>8} {'w1/bare2':>8}")
+    print(f"{'size':>10} {'backend':>7} {'w1 pairs/s':>10} {'w2 pairs/s':>10} {'bare pairs/s':>12} "
+          f"{'pyrender pairs/s':>16} {'w1/bare':>7} {'w1/pyrender':>11}")
     for size in args.sizes.split(","):
         for backend in args.backends.split(","):
             bare = _run(args, size, backend, 0, args.recipe)
             w1 = _run(args, size, backend, 1, args.recipe)["pipeline_w1_s"]
             w2 = _run(args, size, backend, 2, args.recipe)["pipeline_w2_s"]
             n = args.samples
-            print(f"{size:>10} {backend:>7} {n / w1:10.2f} {n / w2:10.2f} {n / bare['bare1_s']:13.2f} "
-                  f"{n / bare['bare2_s']:13.2f} {w1 / bare['bare1_s']:8.2f} {w1 / bare['bare2_s']:8.2f}",
+            print(f"{size:>10} {backend:>7} {n / w1:10.2f} {n / w2:10.2f} {n / bare['bare_s']:12.2f} "
+                  f"{n / bare['pyrender_s']:16.2f} {w1 / bare['bare_s']:7.2f} {w1 / bare['pyrender_s']:11.2f}",
                   flush=True)
             if args.ray:
                 r = _run(args, size, backend, 2, args.recipe, "ray")

@@ -147,7 +147,8 @@ def _worker_init(recipe_text: str, recipe_path: str, overrides: tuple[str, ...],
     select_backend(backend)
     recipe = loads_recipe(recipe_text, recipe_path, list(overrides))
     _WORKER["recipe"] = recipe
-    _WORKER["renderer"] = StageRenderer(recipe.render.width, recipe.render.height, backend=backend)
+    _WORKER["renderer"] = StageRenderer(recipe.render.width, recipe.render.height, backend=backend,
+                                       antialias=recipe.render.antialias)
 
 
 def _render_shard(plan: ShardPlan, data_dir: str, keep_usd: str | None) -> dict[str, Any]:

@@ -158,7 +158,8 @@ class RenderConfig:
     depth_scale: float = 1e-5  # metres per 16-bit depth step (1e-5: 10 um, 0.655 m range)
     splits: dict[str, float] = field(default_factory=lambda: {"train": 0.8, "val": 0.1, "test": 0.1})
     backend: str = "auto"  # egl | osmesa | auto (egl, then osmesa)
-    znear_m: float = 0.01  # near clip: larger is more exact depth (24-bit z-buffer)
+    znear_m: float = 0.01  # near clip plane (depth itself is exact float32 at any znear)
+    antialias: bool = True  # 4x multisampled RGB (an extra colour pass; depth and ids are never AA)
 
     def validate(self) -> None:
         for name in ("width", "height"):
@@ -262,6 +263,7 @@ class LightConfig:
     exposure_ev: Dist = Dist("uniform", (-0.5, 0.5))  # stops applied to intensity
     cone_angle_deg: Dist = Dist("uniform", (45.0, 70.0))  # half-angle of the cone
     softness: Dist = Dist("uniform", (0.3, 0.8))  # fraction of the cone that falls off
+    falloff_exponent: Dist = Dist("uniform", (1.0, 4.0))  # n of the cos^n off-axis falloff (0: none)
     offset_m: Dist = Dist("uniform", (0.001, 0.004))  # light beside the lens, along camera +y
     color_temperature_k: Dist = Dist("uniform", (4500.0, 6500.0))
     ambient: Dist = Dist.constant(0.0)  # fill light, fraction of white
@@ -272,6 +274,7 @@ class LightConfig:
         _check_range("scene.light.intensity", self.intensity, 0.0, 1e6, "must be >= 0")
         _check_range("scene.light.cone_angle_deg", self.cone_angle_deg, 1.0, 89.0, "must lie in [1, 89]")
         _check_range("scene.light.softness", self.softness, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range("scene.light.falloff_exponent", self.falloff_exponent, 0.0, 50.0, "must lie in [0, 50]")
         _check_range(
             "scene.light.color_temperature_k", self.color_temperature_k, 1000.0, 40000.0, "must lie in [1000, 40000] K"
         )
@@ -303,8 +306,9 @@ class AssetConfig:
     spread_m: float = 0.05  # surface placement: x and y drawn in [-spread, spread]
     albedo: tuple[tuple[float, float], ...] = ()  # linear RGB ranges [[r0,r1],[g0,g1],[b0,b1]]
     roughness: Dist = Dist("uniform", (0.3, 0.7))  # base GGX roughness
-    wetness: Dist = Dist.constant(0.0)  # clear-coat weight: roughness -> lerp(roughness, coat, wetness)
-    coat_roughness: Dist = Dist("uniform", (0.02, 0.15))
+    wetness: Dist = Dist.constant(0.0)  # weight of the wet clear-coat lobe over the base lobe
+    coat_roughness: Dist = Dist("uniform", (0.02, 0.15))  # GGX roughness of the clear coat
+    ior: Dist = Dist("uniform", (1.33, 1.45))  # refractive index: Fresnel F0 0.020-0.034
     deformation: Dist = Dist.constant(1.0)  # multiplies the shape noise
     mottling: Dist | None = None  # texture patterns in [0, 1]
     vessels: Dist | None = None
@@ -336,6 +340,7 @@ class AssetConfig:
             d = getattr(self, name)
             if d is not None:
                 _check_range(f"{key}.{name}", d, 0.0, 1.0, "must lie in [0, 1]")
+        _check_range(f"{key}.ior", self.ior, 1.0, 3.0, "must lie in [1, 3]")
         _check_range(f"{key}.deformation", self.deformation, 0.0, 5.0, "must lie in [0, 5]")
         _check_range(f"{key}.jaw_deg", self.jaw_deg, -20.0, 80.0, "must lie in [-20, 80] degrees")
         _check_range(f"{key}.wrist_deg", self.wrist_deg, -90.0, 90.0, "must lie in [-90, 90] degrees")

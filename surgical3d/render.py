@@ -1,20 +1,14 @@
-"""Render a USD stage offscreen with pyrender: left/right RGB, z-depth in metres, instance ids.
+"""Render a USD stage offscreen: left/right RGB, z-depth in metres, instance ids.
 
 Everything is read from the stage (meshes, UsdPreviewSurface materials and textures, UsdLux
-lights, the two cameras and /Render products), so what usdview shows is what we render.
-
-Exactness (measured on Mesa llvmpipe, pyrender 0.1.45):
-- pyrender samples pixel (u, v) at window position (u + 0.5, v + 0.5), so an OpenCV K maps to
-  ``IntrinsicsCamera(fx, fy, cx + 0.5, cy + 0.5)``.
-- Its default pass renders into a 4x multisampled buffer and its depth blit keeps one sample
-  off the pixel centre (errors ~1e-4 relative, worse at outlines). We take depth and instance
-  ids from the ``SEG`` pass instead, which disables multisampling, so every pixel is sampled
-  at its centre (~1e-7 relative on planes); RGB keeps the antialiased pass.
+lights, the two cameras and /Render products), so what usdview shows is what we render. The
+drawing is :mod:`surgical3d.raster` (our shaders in an EGL or OSMesa context): one
+single-sampled pass per eye writes colour, depth and ids together, every pixel sampled at its
+centre, so depth is exact to float32 (~1e-7 relative on planes).
 """
 
 from __future__ import annotations
 
-import atexit
 import ctypes.util
 import logging
 import os
@@ -26,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from .errors import AssetError, Surgical3DError
+from .raster import DrawLight, DrawMaterial, DrawMesh, DrawScene
 
 log = logging.getLogger(__name__)
 
@@ -37,13 +32,9 @@ class RendererError(Surgical3DError):
 
 
 def _probe(platform: str) -> bool:
-    """Whether pyrender can open an offscreen context with ``platform`` (in a child process,
-    since PyOpenGL fixes its platform at first import)."""
-    code = (
-        "import numpy as np\n"
-        "np.infty = getattr(np, 'infty', np.inf)\n"
-        "import pyrender\nr = pyrender.OffscreenRenderer(8, 8)\nr.delete()\n"
-    )
+    """Whether our rasteriser can open an offscreen context with ``platform`` (in a child
+    process, since PyOpenGL fixes its platform at first import)."""
+    code = f"from surgical3d.raster import rasterizer\nrasterizer({platform!r})\n"
     env = dict(os.environ, PYOPENGL_PLATFORM=platform)
     try:
         res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=60)
@@ -53,7 +44,7 @@ def _probe(platform: str) -> bool:
 
 
 def select_backend(name: str = "auto") -> str:
-    """Choose the OpenGL platform before pyrender is imported: ``egl``, ``osmesa``, or ``auto``
+    """Choose the OpenGL platform before PyOpenGL is imported: ``egl``, ``osmesa``, or ``auto``
     (the environment's ``PYOPENGL_PLATFORM`` if set, else EGL, falling back to OSMesa)."""
     global _BACKEND
     if _BACKEND is not None:
@@ -84,16 +75,6 @@ def select_backend(name: str = "auto") -> str:
     return name
 
 
-def _pyrender():
-    if not hasattr(np, "infty"):
-        np.inf = np.inf  # pyrender 0.1.45 still uses the alias that numpy 2 removed
-    if _BACKEND is None:
-        select_backend("auto")
-    import pyrender
-
-    return pyrender
-
-
 @dataclass
 class EyeRender:
     """One eye. rgb: (H, W, 3) uint8; depth_m: (H, W) float32, 0 = no surface;
@@ -107,7 +88,7 @@ class EyeRender:
 
 
 # --------------------------------------------------------------------------------------------
-# Stage → pyrender scene
+# Stage → draw scene
 
 
 def _np(value: Any, dtype=np.float64) -> np.ndarray:
@@ -146,17 +127,17 @@ def _primvar_corners(values: np.ndarray, interp: str, indices: np.ndarray, count
     raise AssetError(prim, f"unsupported {name} interpolation {interp!r}")
 
 
-def _read_material(prim, pyrender, texture_cache: dict[str, Any]):
+def _read_material(prim, texture_cache: dict[str, np.ndarray]) -> DrawMaterial:
+    """The UsdPreviewSurface bound to ``prim`` (diffuseColor constant or from a UsdUVTexture,
+    roughness, metallic, ior, clearcoat, clearcoatRoughness); no material gives grey."""
     from pxr import UsdShade
 
     mat, _ = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()
-    base = [0.5, 0.5, 0.5, 1.0]
-    kw: dict[str, Any] = {"metallicFactor": 0.0, "roughnessFactor": 0.5}
     if not mat:
-        return pyrender.MetallicRoughnessMaterial(baseColorFactor=base, **kw)
+        return DrawMaterial()
     shader = mat.ComputeSurfaceSource()[0]
     if not shader or shader.GetIdAttr().Get() != "UsdPreviewSurface":
-        return pyrender.MetallicRoughnessMaterial(baseColorFactor=base, **kw)
+        return DrawMaterial()
 
     def value(name, default):
         inp = shader.GetInput(name)
@@ -169,10 +150,6 @@ def _read_material(prim, pyrender, texture_cache: dict[str, Any]):
         return (default if v is None else v), None
 
     color, color_src = value("diffuseColor", (0.18, 0.18, 0.18))
-    rough, _ = value("roughness", 0.5)
-    metal, _ = value("metallic", 0.0)
-    opacity, _ = value("opacity", 1.0)
-    kw = {"metallicFactor": float(metal), "roughnessFactor": float(rough)}
     tex = None
     if color_src is not None:
         tex_shader = UsdShade.Shader(color_src.GetPrim())
@@ -186,12 +163,18 @@ def _read_material(prim, pyrender, texture_cache: dict[str, Any]):
                 img = cv2.imread(path, cv2.IMREAD_COLOR)
                 if img is None:
                     raise AssetError(path, f"cannot read texture of {prim.GetPath()}")
-                texture_cache[path] = pyrender.Texture(source=np.ascontiguousarray(img[..., ::-1]),
-                                                       source_channels="RGB")
+                texture_cache[path] = np.ascontiguousarray(img[..., ::-1])
             tex = texture_cache[path]
-        color = (1.0, 1.0, 1.0)
-    base = [float(color[0]), float(color[1]), float(color[2]), float(opacity)]
-    return pyrender.MetallicRoughnessMaterial(baseColorFactor=base, baseColorTexture=tex, **kw)
+            color = (1.0, 1.0, 1.0)
+    return DrawMaterial(
+        base_color=tuple(float(c) for c in color),
+        texture=tex,
+        roughness=float(value("roughness", 0.5)[0]),
+        metallic=float(value("metallic", 0.0)[0]),
+        ior=float(value("ior", 1.5)[0]),
+        clearcoat=float(value("clearcoat", 0.0)[0]),
+        clearcoat_roughness=float(value("clearcoatRoughness", 0.01)[0]),
+    )
 
 
 def _instance_id(prim) -> int:
@@ -215,17 +198,35 @@ def _color_temperature_rgb(light) -> np.ndarray:
     return color
 
 
-def stage_to_scene(stage):
-    """A pyrender scene of the stage's meshes and lights, and the SEG colour of each mesh node."""
+def _read_light(prim, light, M: np.ndarray) -> DrawLight:
+    from pxr import UsdLux
+
+    intensity = float(light.GetIntensityAttr().Get() or 0.0) * 2.0 ** float(light.GetExposureAttr().Get() or 0.0)
+    radiance = intensity * _color_temperature_rgb(light)
+    direction = -M[:3, 2] / max(np.linalg.norm(M[:3, 2]), 1e-30)  # UsdLux lights emit along -z
+    if prim.IsA(UsdLux.DistantLight):
+        return DrawLight("distant", radiance, direction=direction)
+    out = DrawLight("local", radiance, position=M[:3, 3].copy(), direction=direction)
+    if prim.HasAPI(UsdLux.ShapingAPI):
+        shaping = UsdLux.ShapingAPI(prim)
+        cone = np.radians(float(shaping.GetShapingConeAngleAttr().Get() or 180.0))
+        soft = float(shaping.GetShapingConeSoftnessAttr().Get() or 0.0)
+        if cone < np.pi:
+            outer = min(cone, np.pi - 1e-3)
+            out.cos_outer = float(np.cos(outer))
+            out.cos_inner = float(max(np.cos(outer * (1.0 - soft)), out.cos_outer + 1e-6))
+        out.focus = max(float(shaping.GetShapingFocusAttr().Get() or 0.0), 0.0)
+    return out
+
+
+def stage_to_scene(stage) -> DrawScene:
+    """The stage's visible meshes (in metres, per-corner attributes, triangulated) and lights."""
     from pxr import Usd, UsdGeom, UsdLux
 
-    pyrender = _pyrender()
     mpu = UsdGeom.GetStageMetersPerUnit(stage)
     scale = np.diag([mpu, mpu, mpu, 1.0])
-    ambient = np.zeros(3)
-    nodes_seg: dict[Any, np.ndarray] = {}
-    scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 1.0], ambient_light=[0.0, 0.0, 0.0])
-    texture_cache: dict[str, Any] = {}
+    scene = DrawScene(meshes=[], lights=[])
+    texture_cache: dict[str, np.ndarray] = {}
     xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
     for prim in stage.Traverse():
         if prim.IsA(UsdGeom.Mesh):
@@ -250,85 +251,45 @@ def stage_to_scene(stage):
             if st and st.HasValue():
                 vals = _np(st.ComputeFlattened(), np.float32)
                 uv = _primvar_corners(vals, st.GetInterpolation(), idx, counts, len(pts), "st", str(prim.GetPath()))
-                uv = np.c_[uv[:, 0], 1.0 - uv[:, 1]]  # USD st has v up; pyrender images have row 0 on top
+                uv = np.c_[uv[:, 0], 1.0 - uv[:, 1]]  # USD st has v up; texture row 0 is the top
             if mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded:
                 tris = tris[:, ::-1]
-            material = _read_material(prim, pyrender, texture_cache)
             if nrm is None:
-                # Flat shading: pyrender computes nothing itself, so give face normals per corner.
+                # Flat shading: face normals per corner.
                 tri_pos = pos[tris]
                 fn = np.cross(tri_pos[:, 1] - tri_pos[:, 0], tri_pos[:, 2] - tri_pos[:, 0])
                 fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-30)
                 nrm = np.zeros_like(pos)
                 nrm[tris.ravel()] = np.repeat(fn, 3, axis=0)
-            primitive = pyrender.Primitive(
-                positions=pos, normals=nrm, texcoord_0=uv, indices=tris.astype(np.uint32),
-                material=material, mode=pyrender.constants.GLTF.TRIANGLES)
-            M = _np(xcache.GetLocalToWorldTransform(prim)).T
-            node = scene.add(pyrender.Mesh([primitive]), pose=scale @ M)
-            iid = _instance_id(prim)
-            nodes_seg[node] = np.array([iid & 255, (iid >> 8) & 255, 0], dtype=np.uint8)
+            M = scale @ _np(xcache.GetLocalToWorldTransform(prim)).T
+            scene.meshes.append(DrawMesh(pos, nrm, uv, tris.astype(np.uint32), _read_material(prim, texture_cache),
+                                         _instance_id(prim), M))
         elif prim.HasAPI(UsdLux.LightAPI) or prim.IsA(UsdLux.BoundableLightBase) or prim.IsA(
                 UsdLux.NonboundableLightBase):
             light = UsdLux.LightAPI(prim)
-            intensity = float(light.GetIntensityAttr().Get() or 0.0) * 2.0 ** float(
-                light.GetExposureAttr().Get() or 0.0)
-            color = _color_temperature_rgb(light)
             M = scale @ _np(xcache.GetLocalToWorldTransform(prim)).T
-            M[:3, :3] /= np.linalg.norm(M[:3, :3], axis=0, keepdims=True)
             if prim.IsA(UsdLux.DomeLight):
-                ambient += intensity * color
-            elif prim.IsA(UsdLux.DistantLight):
-                scene.add(pyrender.DirectionalLight(color=color, intensity=intensity), pose=M)
-            elif prim.HasAPI(UsdLux.ShapingAPI):
-                shaping = UsdLux.ShapingAPI(prim)
-                cone = np.radians(float(shaping.GetShapingConeAngleAttr().Get() or 90.0))
-                soft = float(shaping.GetShapingConeSoftnessAttr().Get() or 0.0)
-                outer = min(cone, np.pi / 2 - 1e-3)
-                scene.add(pyrender.SpotLight(color=color, intensity=intensity, innerConeAngle=outer * (1 - soft),
-                                             outerConeAngle=outer), pose=M)
+                intensity = float(light.GetIntensityAttr().Get() or 0.0) * 2.0 ** float(
+                    light.GetExposureAttr().Get() or 0.0)
+                scene.ambient = scene.ambient + intensity * _color_temperature_rgb(light)
             else:
-                scene.add(pyrender.PointLight(color=color, intensity=intensity), pose=M)
-    scene.ambient_light = np.clip(ambient, 0, None)
-    return scene, nodes_seg
-
-
-_SHARED: dict[str, Any] = {}
-
-
-def _shared_offscreen(width: int, height: int):
-    """The process's one pyrender OffscreenRenderer, resized as needed. pyrender's EGL teardown
-    terminates the display every context shares, so a second renderer deleted would break the
-    first; one per process, freed at exit, avoids that."""
-    pyrender = _pyrender()
-    r = _SHARED.get("renderer")
-    if r is None:
-        r = pyrender.OffscreenRenderer(width, height)
-        _SHARED["renderer"] = r
-        atexit.register(_free_shared)
-    elif (r.viewport_width, r.viewport_height) != (width, height):
-        r.viewport_width, r.viewport_height = width, height
-    return r
-
-
-def _free_shared() -> None:
-    r = _SHARED.pop("renderer", None)
-    if r is not None:
-        try:
-            r.delete()
-        except Exception:  # the GL library may already be unloading at interpreter exit
-            log.debug("offscreen renderer teardown failed", exc_info=True)
+                scene.lights.append(_read_light(prim, light, M))
+    scene.ambient = np.clip(scene.ambient, 0, None)
+    return scene
 
 
 class StageRenderer:
-    """Renders stages into the process's shared offscreen GL context (resized to each stage's
-    render products). Cheap to create; ``close`` is kept for symmetry and frees nothing."""
+    """Renders stages in the process's shared GL context (see :mod:`surgical3d.raster`), at
+    each stage's render-product resolution. ``antialias`` adds a 4x multisampled colour pass
+    (depth and ids always come from the single-sampled pass). ``close`` frees nothing: the
+    context lives until the process exits."""
 
-    def __init__(self, width: int, height: int, backend: str = "auto"):
-        select_backend(backend)
-        self._pyrender = _pyrender()
+    def __init__(self, width: int, height: int, backend: str = "auto", antialias: bool = False):
+        from .raster import rasterizer
+
         self.width, self.height = width, height
-        self._r = _shared_offscreen(width, height)
+        self.antialias = antialias
+        self._r = rasterizer(select_backend(backend))
 
     def close(self) -> None:
         """Release this handle (the shared context lives until the process exits)."""
@@ -345,29 +306,21 @@ class StageRenderer:
         from .compose import stage_cameras
 
         cams = stage_cameras(stage)
-        scene, seg = stage_to_scene(stage)
-        return {eye: self.render_eye(scene, seg, cam) for eye, cam in cams.items()}
+        return self.render_scene(stage_to_scene(stage), cams)
 
-    def render_eye(self, scene, seg: dict, cam: dict[str, Any]) -> EyeRender:
-        """One eye: ``cam`` holds K, cam2world (OpenCV), width, height, znear, zfar."""
-        from .stereo_rig import CV_TO_GL
-
-        pyrender = self._pyrender
-        W, H = cam["width"], cam["height"]
+    def render_scene(self, scene: DrawScene, cams: dict[str, dict[str, Any]]) -> dict[str, EyeRender]:
+        """Render ``scene`` from each camera: ``cams[eye]`` holds K, cam2world (OpenCV), width,
+        height, znear, zfar."""
         if self._r is None:
             raise RendererError("this StageRenderer was closed")
-        if (W, H) != (self.width, self.height):
-            self._r = _shared_offscreen(W, H)
-            self.width, self.height = W, H
-        K = cam["K"]
-        camera = pyrender.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5,
-                                           znear=cam["znear"], zfar=cam["zfar"])
-        node = scene.add(camera, pose=cam["cam2world"] @ CV_TO_GL)
+        items = self._r.upload(scene)
         try:
-            rgb, _ = self._r.render(scene, pyrender.RenderFlags.NONE)
-            seg_rgb, depth = self._r.render(scene, pyrender.RenderFlags.SEG, seg)
+            out = {}
+            for eye, cam in cams.items():
+                c2w = np.asarray(cam["cam2world"], np.float64)
+                rgb, depth, ids = self._r.draw(scene, items, cam["K"], np.linalg.inv(c2w), cam["width"],
+                                               cam["height"], cam["znear"], cam["zfar"], self.antialias)
+                out[eye] = EyeRender(rgb, depth, ids, cam["K"], c2w)
+            return out
         finally:
-            scene.remove_node(node)
-        inst = seg_rgb[..., 0].astype(np.uint16) | (seg_rgb[..., 1].astype(np.uint16) << 8)
-        depth = np.asarray(depth, dtype=np.float32)
-        return EyeRender(np.ascontiguousarray(rgb[..., :3]), depth, inst, K, cam["cam2world"])
+            self._r.release(items)

@@ -32,7 +32,7 @@ def test_every_shipped_recipe_loads():
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("[render]\nwidht = 64\n", "r.toml: render.widht = 64: unknown key (known: ['backend', 'depth_scale', "
+        ("[render]\nwidht = 64\n", "r.toml: render.widht = 64: unknown key (known: ['antialias', 'backend', 'depth_scale', "
          "'height', 'image_format', 'jpeg_quality', 'num_samples', 'png_compression', 'samples_per_shard', "
          "'seed', 'splits', 'width', 'znear_m'])"),
         ("[render]\nwidth = '64'\n", "r.toml: render.width = '64': expected an integer"),

@@ -33,6 +33,9 @@ class Part:
     texture: np.ndarray | None = None  # (T, T, 3) uint8 sRGB, modulated by nothing (albedo baked in)
     meta: dict[str, Any] = field(default_factory=dict)
     role: str = "solid"
+    clearcoat: float = 0.0  # weight of the wet clear-coat lobe
+    clearcoat_roughness: float = 0.01
+    ior: float = 1.5  # dielectric F0 = ((ior - 1) / (ior + 1))^2
 
 
 def _waves(rng: np.random.Generator, n_waves: int, freq: tuple[float, float]):

@@ -71,6 +71,7 @@ def draw_light(lc: LightConfig, rng: np.random.Generator) -> dict[str, Any]:
         "color_temperature_k": lc.color_temperature_k.sample(rng),
         "ambient": lc.ambient.sample(rng),
         "fill_count": float(round(lc.fill_count.sample(rng))),
+        "falloff_exponent": lc.falloff_exponent.sample(rng),
     }
 
 
@@ -114,15 +115,12 @@ def draw_asset(a: AssetConfig, rng: np.random.Generator, recipe: Recipe, blood: 
     rec: dict[str, Any] = {"scale": a.scale.sample(rng)}
     albedo = _albedo(rng, a)
     rough, wet, coat = a.roughness.sample(rng), a.wetness.sample(rng), a.coat_roughness.sample(rng)
-    # The renderer has one GGX lobe: a wet clear coat is folded into the roughness.
-    eff_rough = (1 - wet) * rough + wet * coat
     rec.update(
         {
             "albedo": list(albedo),
             "roughness": rough,
             "wetness": wet,
             "coat_roughness": coat,
-            "roughness_effective": eff_rough,
             "deformation": a.deformation.sample(rng),
         }
     )
@@ -135,7 +133,7 @@ def draw_asset(a: AssetConfig, rng: np.random.Generator, recipe: Recipe, blood: 
     if a.kind == "mesh":
         path = Path(a.path)
         parts = load_mesh(
-            path if path.is_absolute() else recipe.asset_dir() / path, UNITS_M[a.units], albedo, eff_rough, a.up_axis
+            path if path.is_absolute() else recipe.asset_dir() / path, UNITS_M[a.units], albedo, rough, a.up_axis
         )
         for p in parts:
             p.vertices = p.vertices * rec["scale"]
@@ -149,7 +147,11 @@ def draw_asset(a: AssetConfig, rng: np.random.Generator, recipe: Recipe, blood: 
             wrist_yaw_deg=yaw,
             **tex,
         )
-        parts = GENERATORS[a.kind](rng, rec["scale"], albedo, eff_rough, opts)
+        parts = GENERATORS[a.kind](rng, rec["scale"], albedo, rough, opts)
+    # The wet film: a clear-coat lobe over the base GGX lobe, with the tissue's refractive index.
+    rec["ior"] = a.ior.sample(rng)
+    for p in parts:
+        p.clearcoat, p.clearcoat_roughness, p.ior = wet, coat, rec["ior"]
     rec["shape"] = {k: float(v) for p in parts for k, v in p.meta.items()}
     return parts, rec
 

@@ -89,6 +89,10 @@ def build_stage(sample: Sample, texture_dir: str | Path, stage_path: str | Path 
             shader.CreateIdAttr("UsdPreviewSurface")
             shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(part.roughness))
             shader.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(float(part.metallic))
+            shader.CreateInput("ior", Sdf.ValueTypeNames.Float).Set(float(part.ior))
+            if part.clearcoat > 0:
+                shader.CreateInput("clearcoat", Sdf.ValueTypeNames.Float).Set(float(part.clearcoat))
+                shader.CreateInput("clearcoatRoughness", Sdf.ValueTypeNames.Float).Set(float(part.clearcoat_roughness))
             if part.texture is not None:
                 key = id(part.texture)
                 if key not in written:
@@ -154,6 +158,7 @@ def build_stage(sample: Sample, texture_dir: str | Path, stage_path: str | Path 
     shaping = UsdLux.ShapingAPI.Apply(light.GetPrim())
     shaping.CreateShapingConeAngleAttr(float(lt["cone_angle_deg"]))
     shaping.CreateShapingConeSoftnessAttr(float(lt["softness"]))
+    shaping.CreateShapingFocusAttr(float(lt.get("falloff_exponent", 0.0)))  # cos^focus off axis
     if lt["ambient"] > 0:
         dome = UsdLux.DomeLight.Define(stage, "/World/Fill")
         dome.CreateIntensityAttr(float(lt["ambient"]))

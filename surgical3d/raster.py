@@ -1,0 +1,532 @@
+"""Our OpenGL rasteriser: one pass per eye gives RGB, exact z-depth and instance ids.
+
+The fragment shader writes three render targets at once, single-sampled at pixel centres:
+colour (sRGB 8-bit), z-depth in metres (R32F, ``1 / gl_FragCoord.w``, i.e. the perspective-
+correct camera-space z, no depth-buffer linearisation) and the instance id (R16UI). With
+``antialias`` a second, 4x multisampled colour-only pass replaces the colour (depth and ids
+stay single-sampled, so they remain exact).
+
+The projection is built from the OpenCV K directly: pixel (u, v) is sampled at (u, v) in
+OpenCV coordinates, and image row 0 is framebuffer row 0, so reads need no flip.
+
+Shading (``SURFACE_FRAG``), in linear light, for UsdPreviewSurface materials and UsdLux lights:
+- base lobe: Lambert diffuse ``albedo (1 - metallic) / pi`` plus a GGX specular lobe (Schlick
+  Fresnel with F0 from the material's ``ior``, or the albedo for metals; Smith-Schlick G);
+- wet clear coat: a second GGX lobe of weight ``clearcoat`` and roughness
+  ``clearcoatRoughness`` (same F0) on top, the base attenuated by ``1 - clearcoat F``;
+- lights: radiance ``intensity * 2^exposure * colour / d^2`` from point and sphere lights, times
+  the ShapingAPI cone (a smoothstep over ``coneSoftness`` of the cone half-angle) and the
+  off-axis ``cos^focus`` falloff; distant lights; a dome light as ambient ``albedo * L``.
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import logging
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+MAX_LIGHTS = 8
+
+VERT = """#version 330 core
+layout(location = 0) in vec3 position;
+layout(location = 1) in vec3 normal;
+layout(location = 2) in vec2 texcoord;
+uniform mat4 M;
+uniform mat3 N;
+uniform mat4 P;
+uniform mat4 V;
+out vec3 w_pos;
+out vec3 w_nrm;
+out vec2 uv;
+void main() {
+    vec4 p = M * vec4(position, 1.0);
+    w_pos = p.xyz;
+    w_nrm = N * normal;
+    uv = texcoord;
+    gl_Position = P * (V * p);
+}
+"""
+
+SURFACE_FRAG = """#version 330 core
+in vec3 w_pos;
+in vec3 w_nrm;
+in vec2 uv;
+uniform vec3 cam_pos;
+uniform vec3 base_color;
+uniform int has_texture;
+uniform sampler2D albedo_tex;
+uniform float roughness;
+uniform float metallic;
+uniform float f0;
+uniform float coat;
+uniform float coat_roughness;
+uniform vec3 ambient;
+uniform int n_lights;
+uniform vec3 light_pos[MAX_LIGHTS];
+uniform vec3 light_dir[MAX_LIGHTS];
+uniform vec3 light_rad[MAX_LIGHTS];
+uniform vec4 light_shape[MAX_LIGHTS];  // cos outer, cos inner, focus, kind (0 local, 1 distant)
+uniform uint instance_id;
+layout(location = 0) out vec4 out_rgb;
+layout(location = 1) out float out_depth;
+layout(location = 2) out uint out_id;
+
+const float PI = 3.14159265358979;
+
+float ggx(float nh, float a) {
+    float a2 = a * a;
+    float d = nh * nh * (a2 - 1.0) + 1.0;
+    return a2 / (PI * d * d);
+}
+
+float smith(float nv, float nl, float r) {
+    float k = (r + 1.0) * (r + 1.0) / 8.0;
+    return nv / (nv * (1.0 - k) + k) * nl / (nl * (1.0 - k) + k);
+}
+
+float pow5(float x) {
+    float x2 = x * x;
+    return x2 * x2 * x;
+}
+
+vec3 to_srgb(vec3 c) {
+    c = clamp(c, 0.0, 1.0);
+    return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(vec3(0.0031308), c));
+}
+
+void main() {
+    vec3 albedo = base_color;
+    if (has_texture == 1) albedo *= texture(albedo_tex, uv).rgb;
+    vec3 v = normalize(cam_pos - w_pos);
+    vec3 n = normalize(w_nrm);
+    if (dot(n, v) < 0.0) n = -n;  // two-sided: sheets are lit from the side they are seen
+    float nv = max(dot(n, v), 1e-3);
+    float r = clamp(roughness, 0.04, 1.0);
+    float cr = clamp(coat_roughness, 0.02, 1.0);
+    vec3 spec0 = mix(vec3(f0), albedo, metallic);
+    vec3 diffuse = albedo * (1.0 - metallic) / PI;
+    vec3 col = ambient * albedo;
+    for (int i = 0; i < n_lights; ++i) {
+        vec3 l;
+        float att = 1.0;
+        vec4 s = light_shape[i];
+        if (s.w > 0.5) {
+            l = -light_dir[i];
+        } else {
+            vec3 d = light_pos[i] - w_pos;
+            float d2 = dot(d, d);
+            l = d * inversesqrt(d2);
+            att = 1.0 / d2;
+            float c = dot(-l, light_dir[i]);
+            if (s.x > -1.5) att *= smoothstep(s.x, s.y, c);
+            if (s.z > 0.0) att *= pow(max(c, 0.0), s.z);
+        }
+        float nl = dot(n, l);
+        if (nl <= 0.0 || att <= 0.0) continue;
+        vec3 h = normalize(l + v);
+        float nh = max(dot(n, h), 0.0);
+        float fv = pow5(1.0 - max(dot(v, h), 0.0));
+        vec3 F = spec0 + (1.0 - spec0) * fv;
+        vec3 base = (1.0 - F) * diffuse + F * (ggx(nh, r * r) * smith(nv, nl, r) / (4.0 * nv * nl));
+        vec3 lit = base;
+        if (coat > 0.0) {
+            float Fc = coat * (f0 + (1.0 - f0) * fv);
+            lit = base * (1.0 - Fc) + Fc * ggx(nh, cr * cr) * smith(nv, nl, cr) / (4.0 * nv * nl);
+        }
+        col += light_rad[i] * (att * nl) * lit;
+    }
+    out_rgb = vec4(to_srgb(col), 1.0);
+    out_depth = 1.0 / gl_FragCoord.w;
+    out_id = instance_id;
+}
+"""
+
+
+class GLError(RuntimeError):
+    """An OpenGL call failed (shader compilation, framebuffer completeness)."""
+
+
+@dataclass
+class DrawMaterial:
+    """A UsdPreviewSurface in render terms: linear ``base_color``, optional sRGB ``texture``
+    (H, W, 3) uint8 with row 0 at v = 1, ``roughness``, ``metallic``, ``ior``, ``clearcoat``,
+    ``clearcoat_roughness``."""
+
+    base_color: tuple[float, float, float] = (0.18, 0.18, 0.18)
+    texture: np.ndarray | None = None
+    roughness: float = 0.5
+    metallic: float = 0.0
+    ior: float = 1.5
+    clearcoat: float = 0.0
+    clearcoat_roughness: float = 0.01
+
+    @property
+    def f0(self) -> float:
+        return ((self.ior - 1.0) / (self.ior + 1.0)) ** 2
+
+
+@dataclass
+class DrawMesh:
+    """Triangles in world units of metres: per-vertex ``positions``, ``normals`` (V, 3) and
+    ``uv`` (V, 2) or None, ``indices`` (T, 3) uint32, ``model`` (4, 4) object → world."""
+
+    positions: np.ndarray
+    normals: np.ndarray
+    uv: np.ndarray | None
+    indices: np.ndarray
+    material: DrawMaterial
+    instance_id: int
+    model: np.ndarray
+
+
+@dataclass
+class DrawLight:
+    """``kind`` "local" (point / sphere, optionally shaped) or "distant"; ``radiance`` RGB
+    (intensity × colour); ``position`` and emission ``direction`` in world metres; the cone as
+    ``cos_outer`` / ``cos_inner`` (no cone: -2) and the ``focus`` exponent."""
+
+    kind: str
+    radiance: np.ndarray
+    position: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    direction: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -1.0]))
+    cos_outer: float = -2.0
+    cos_inner: float = -2.0
+    focus: float = 0.0
+
+
+@dataclass
+class DrawScene:
+    meshes: list[DrawMesh]
+    lights: list[DrawLight]
+    ambient: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def projection_from_K(K: np.ndarray, width: int, height: int, znear: float, zfar: float) -> np.ndarray:
+    """Clip-space matrix for OpenCV camera coordinates (x right, y down, z forward): the
+    point at pixel (u, v) of K lands on window position (u + 0.5, v + 0.5), whose centre
+    OpenGL samples, with image row v in framebuffer row v."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    P = np.zeros((4, 4))
+    P[0, 0] = 2.0 * fx / width
+    P[0, 2] = 2.0 * (cx + 0.5) / width - 1.0
+    P[1, 1] = 2.0 * fy / height
+    P[1, 2] = 2.0 * (cy + 0.5) / height - 1.0
+    P[2, 2] = (zfar + znear) / (zfar - znear)
+    P[2, 3] = -2.0 * zfar * znear / (zfar - znear)
+    P[3, 2] = 1.0
+    return P
+
+
+# --------------------------------------------------------------------------------------------
+# The process's context
+
+
+def _create_platform(backend: str):
+    """An offscreen context from pyrender's platform classes (EGL or OSMesa); its default
+    framebuffer is unused (8x8), everything renders into our framebuffer objects."""
+    if backend == "egl":
+        from pyrender.platforms.egl import EGLPlatform
+
+        platform = EGLPlatform(8, 8)
+    else:
+        from pyrender.platforms.osmesa import OSMesaPlatform
+
+        platform = OSMesaPlatform(8, 8)
+    platform.init_context()
+    platform.make_current()
+    return platform
+
+
+def _compile(kind: int, source: str) -> int:
+    from OpenGL import GL
+
+    sh = GL.glCreateShader(kind)
+    GL.glShaderSource(sh, source)
+    GL.glCompileShader(sh)
+    if not GL.glGetShaderiv(sh, GL.GL_COMPILE_STATUS):
+        raise GLError(f"shader compilation failed: {GL.glGetShaderInfoLog(sh).decode(errors='replace')}")
+    return sh
+
+
+def _link(vert: str, frag: str) -> int:
+    from OpenGL import GL
+
+    prog = GL.glCreateProgram()
+    shaders = [_compile(GL.GL_VERTEX_SHADER, vert), _compile(GL.GL_FRAGMENT_SHADER, frag)]
+    for sh in shaders:
+        GL.glAttachShader(prog, sh)
+    GL.glLinkProgram(prog)
+    if not GL.glGetProgramiv(prog, GL.GL_LINK_STATUS):
+        raise GLError(f"shader link failed: {GL.glGetProgramInfoLog(prog).decode(errors='replace')}")
+    for sh in shaders:
+        GL.glDeleteShader(sh)
+    return prog
+
+
+class Rasterizer:
+    """The process's one GL context, program and framebuffers (pyrender's EGL teardown
+    terminates the display every context shares, so there is one per process, freed at exit).
+    Use :func:`rasterizer`."""
+
+    def __init__(self, backend: str):
+        from OpenGL import GL
+
+        self.backend = backend
+        self._platform = _create_platform(backend)
+        self.program = _link(VERT, SURFACE_FRAG.replace("MAX_LIGHTS", str(MAX_LIGHTS)))
+        self._loc: dict[str, int] = {}
+        self._fbo: dict[tuple, tuple[int, list[int]]] = {}
+        self.renderer_string = GL.glGetString(GL.GL_RENDERER).decode(errors="replace")
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
+        self._vao = GL.glGenVertexArrays(1)
+
+    def loc(self, name: str) -> int:
+        from OpenGL import GL
+
+        if name not in self._loc:
+            self._loc[name] = GL.glGetUniformLocation(self.program, name)
+        return self._loc[name]
+
+    # -- framebuffers ------------------------------------------------------------------------
+    def framebuffer(self, width: int, height: int, samples: int) -> int:
+        """A framebuffer of (RGBA8, R32F depth, R16UI id, 32F depth buffer), or with
+        ``samples`` > 0 a multisampled one of colour and depth buffer only; cached by size."""
+        from OpenGL import GL
+
+        key = (width, height, samples)
+        if key in self._fbo:
+            return self._fbo[key][0]
+        for k in [k for k in self._fbo if k[2] == samples]:  # one per kind: drop other sizes
+            fbo, rbs = self._fbo.pop(k)
+            GL.glDeleteFramebuffers(1, [fbo])
+            GL.glDeleteRenderbuffers(len(rbs), rbs)
+        fbo = GL.glGenFramebuffers(1)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
+        formats = [GL.GL_RGBA8] if samples else [GL.GL_RGBA8, GL.GL_R32F, GL.GL_R16UI]
+        rbs = []
+        for i, fmt in enumerate([*formats, GL.GL_DEPTH_COMPONENT32F]):
+            rb = GL.glGenRenderbuffers(1)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
+            if samples:
+                GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, fmt, width, height)
+            else:
+                GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, fmt, width, height)
+            att = GL.GL_DEPTH_ATTACHMENT if fmt == GL.GL_DEPTH_COMPONENT32F else GL.GL_COLOR_ATTACHMENT0 + i
+            GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, att, GL.GL_RENDERBUFFER, rb)
+            rbs.append(rb)
+        status = GL.glCheckFramebufferStatus(GL.GL_FRAMEBUFFER)
+        if status != GL.GL_FRAMEBUFFER_COMPLETE:
+            raise GLError(f"framebuffer {width}x{height} (samples {samples}) incomplete: 0x{int(status):x}")
+        self._fbo[key] = (fbo, rbs)
+        return fbo
+
+    # -- scene upload --------------------------------------------------------------------------
+    def upload(self, scene: DrawScene) -> list[dict[str, Any]]:
+        """Buffers and textures of every mesh (freed by :meth:`release`)."""
+        from OpenGL import GL
+
+        GL.glBindVertexArray(self._vao)
+        textures: dict[int, int] = {}
+        items = []
+        for m in scene.meshes:
+            bufs = GL.glGenBuffers(4)
+            for buf, arr, target in ((bufs[0], m.positions, GL.GL_ARRAY_BUFFER), (bufs[1], m.normals, GL.GL_ARRAY_BUFFER),
+                                     (bufs[2], m.uv, GL.GL_ARRAY_BUFFER),
+                                     (bufs[3], m.indices, GL.GL_ELEMENT_ARRAY_BUFFER)):
+                if arr is None:
+                    continue
+                dtype = np.uint32 if target == GL.GL_ELEMENT_ARRAY_BUFFER else np.float32
+                data = np.ascontiguousarray(arr, dtype=dtype)
+                GL.glBindBuffer(target, buf)
+                GL.glBufferData(target, data.nbytes, data, GL.GL_STATIC_DRAW)
+            tex = None
+            t = m.material.texture
+            if t is not None:
+                if id(t) not in textures:
+                    textures[id(t)] = self._texture(t)
+                tex = textures[id(t)]
+            M = np.asarray(m.model, np.float64)
+            Nm = np.linalg.inv(M[:3, :3]).T
+            lo, hi = m.positions.min(0), m.positions.max(0)
+            centre = M[:3, :3] @ ((lo + hi) / 2) + M[:3, 3]
+            items.append({"mesh": m, "bufs": bufs, "tex": tex, "count": int(m.indices.size),
+                          "M": M.astype(np.float32), "N": Nm.astype(np.float32), "centre": centre})
+        return items
+
+    def _texture(self, img: np.ndarray) -> int:
+        from OpenGL import GL
+
+        img = np.ascontiguousarray(img, dtype=np.uint8)
+        tex = GL.glGenTextures(1)
+        GL.glBindTexture(GL.GL_TEXTURE_2D, tex)
+        GL.glTexImage2D(GL.GL_TEXTURE_2D, 0, GL.GL_SRGB8, img.shape[1], img.shape[0], 0, GL.GL_RGB,
+                        GL.GL_UNSIGNED_BYTE, img)
+        GL.glGenerateMipmap(GL.GL_TEXTURE_2D)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR_MIPMAP_LINEAR)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_LINEAR)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_WRAP_S, GL.GL_REPEAT)
+        GL.glTexParameteri(GL.GL_TEXTURE_2D, GL.GL_TEXTURE_WRAP_T, GL.GL_REPEAT)
+        return int(tex)
+
+    def release(self, items: list[dict[str, Any]]) -> None:
+        from OpenGL import GL
+
+        texs = {it["tex"] for it in items if it["tex"] is not None}
+        for it in items:
+            GL.glDeleteBuffers(4, it["bufs"])
+        if texs:
+            GL.glDeleteTextures(len(texs), sorted(texs))
+
+    # -- drawing -------------------------------------------------------------------------------
+    def _set_frame_uniforms(self, scene: DrawScene, P: np.ndarray, V: np.ndarray, cam_pos: np.ndarray) -> None:
+        from OpenGL import GL
+
+        if len(scene.lights) > MAX_LIGHTS:
+            raise GLError(f"{len(scene.lights)} lights in the scene; the renderer takes at most {MAX_LIGHTS}")
+        GL.glUseProgram(self.program)
+        GL.glUniformMatrix4fv(self.loc("P"), 1, GL.GL_TRUE, P.astype(np.float32))
+        GL.glUniformMatrix4fv(self.loc("V"), 1, GL.GL_TRUE, V.astype(np.float32))
+        GL.glUniform3f(self.loc("cam_pos"), *map(float, cam_pos))
+        GL.glUniform3f(self.loc("ambient"), *map(float, scene.ambient))
+        GL.glUniform1i(self.loc("n_lights"), len(scene.lights))
+        GL.glUniform1i(self.loc("albedo_tex"), 0)
+        for i, lt in enumerate(scene.lights):
+            GL.glUniform3f(self.loc(f"light_pos[{i}]"), *map(float, lt.position))
+            d = np.asarray(lt.direction, np.float64)
+            GL.glUniform3f(self.loc(f"light_dir[{i}]"), *map(float, d / np.linalg.norm(d)))
+            GL.glUniform3f(self.loc(f"light_rad[{i}]"), *map(float, lt.radiance))
+            GL.glUniform4f(self.loc(f"light_shape[{i}]"), float(lt.cos_outer), float(lt.cos_inner),
+                           float(lt.focus), 1.0 if lt.kind == "distant" else 0.0)
+
+    def _draw_items(self, items: list[dict[str, Any]], world2cam: np.ndarray) -> None:
+        from OpenGL import GL
+
+        GL.glBindVertexArray(self._vao)
+        # Nearest first, so the depth test rejects hidden fragments before they are shaded.
+        z = [float(world2cam[2, :3] @ it["centre"] + world2cam[2, 3]) for it in items]
+        for k in np.argsort(z, kind="stable"):
+            it = items[k]
+            m: DrawMesh = it["mesh"]
+            mat = m.material
+            GL.glUniformMatrix4fv(self.loc("M"), 1, GL.GL_TRUE, it["M"])
+            GL.glUniformMatrix3fv(self.loc("N"), 1, GL.GL_TRUE, it["N"])
+            GL.glUniform3f(self.loc("base_color"), *map(float, mat.base_color))
+            GL.glUniform1f(self.loc("roughness"), float(mat.roughness))
+            GL.glUniform1f(self.loc("metallic"), float(mat.metallic))
+            GL.glUniform1f(self.loc("f0"), float(mat.f0))
+            GL.glUniform1f(self.loc("coat"), float(mat.clearcoat))
+            GL.glUniform1f(self.loc("coat_roughness"), float(mat.clearcoat_roughness))
+            GL.glUniform1ui(self.loc("instance_id"), int(m.instance_id))
+            GL.glUniform1i(self.loc("has_texture"), 1 if it["tex"] is not None else 0)
+            if it["tex"] is not None:
+                GL.glActiveTexture(GL.GL_TEXTURE0)
+                GL.glBindTexture(GL.GL_TEXTURE_2D, it["tex"])
+            for loc, buf, size in ((0, it["bufs"][0], 3), (1, it["bufs"][1], 3), (2, it["bufs"][2], 2)):
+                if loc == 2 and m.uv is None:
+                    GL.glDisableVertexAttribArray(2)
+                    GL.glVertexAttrib2f(2, 0.0, 0.0)
+                    continue
+                GL.glBindBuffer(GL.GL_ARRAY_BUFFER, buf)
+                GL.glEnableVertexAttribArray(loc)
+                GL.glVertexAttribPointer(loc, size, GL.GL_FLOAT, GL.GL_FALSE, 0, None)
+            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, it["bufs"][3])
+            GL.glDrawElements(GL.GL_TRIANGLES, it["count"], GL.GL_UNSIGNED_INT, None)
+
+    def draw(self, scene: DrawScene, items: list[dict[str, Any]], K: np.ndarray, world2cam: np.ndarray,
+             width: int, height: int, znear: float, zfar: float, antialias: bool = False):
+        """Render one view: (rgb (H, W, 3) uint8, depth (H, W) float32 metres with 0 = none,
+        ids (H, W) uint16). ``world2cam`` is OpenCV (x right, y down, z forward)."""
+        from OpenGL import GL
+
+        P = projection_from_K(K, width, height, znear, zfar)
+        cam_pos = np.linalg.inv(world2cam)[:3, 3]
+        self._set_frame_uniforms(scene, P, world2cam, cam_pos)
+        GL.glViewport(0, 0, width, height)
+        GL.glEnable(GL.GL_DEPTH_TEST)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDepthMask(GL.GL_TRUE)
+        GL.glDisable(GL.GL_CULL_FACE)
+        GL.glDisable(GL.GL_BLEND)
+        bg = np.array([*scene.background, 1.0], np.float32)
+        fbo = self.framebuffer(width, height, 0)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
+        GL.glDisable(GL.GL_MULTISAMPLE)
+        GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
+        GL.glClearBufferfv(GL.GL_COLOR, 0, bg)
+        GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
+        GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
+        GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
+        self._draw_items(items, world2cam)
+        depth = self._read(GL.GL_COLOR_ATTACHMENT1, width, height, GL.GL_RED, GL.GL_FLOAT, np.float32, 1)
+        ids = self._read(GL.GL_COLOR_ATTACHMENT2, width, height, GL.GL_RED_INTEGER, GL.GL_UNSIGNED_SHORT,
+                         np.uint16, 1)
+        if antialias:
+            ms = self.framebuffer(width, height, 4)
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, ms)
+            GL.glEnable(GL.GL_MULTISAMPLE)
+            GL.glDrawBuffers(1, [GL.GL_COLOR_ATTACHMENT0])
+            GL.glClearBufferfv(GL.GL_COLOR, 0, bg)
+            GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
+            self._draw_items(items, world2cam)
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, ms)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fbo)
+            GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)
+            GL.glDrawBuffers(1, [GL.GL_COLOR_ATTACHMENT0])
+            GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
+        rgba = self._read(GL.GL_COLOR_ATTACHMENT0, width, height, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, np.uint8, 4)
+        return np.ascontiguousarray(rgba[..., :3]), depth, ids
+
+    @staticmethod
+    def _read(attachment: int, width: int, height: int, fmt: int, gltype: int, dtype, channels: int) -> np.ndarray:
+        from OpenGL import GL
+
+        GL.glReadBuffer(attachment)
+        out = np.empty((height, width, channels) if channels > 1 else (height, width), dtype)
+        GL.glReadPixels(0, 0, width, height, fmt, gltype, out.ctypes.data_as(ctypes.c_void_p))
+        return out
+
+    def delete(self) -> None:
+        from OpenGL import GL
+
+        try:
+            for fbo, rbs in self._fbo.values():
+                GL.glDeleteFramebuffers(1, [fbo])
+                GL.glDeleteRenderbuffers(len(rbs), rbs)
+            GL.glDeleteProgram(self.program)
+        finally:
+            self._fbo.clear()
+            self._platform.delete_context()
+
+
+_SHARED: dict[str, Rasterizer] = {}
+
+
+def rasterizer(backend: str) -> Rasterizer:
+    """The process's rasteriser (created on first use, freed at exit)."""
+    r = _SHARED.get("r")
+    if r is None:
+        os.environ["PYOPENGL_PLATFORM"] = backend
+        r = Rasterizer(backend)
+        _SHARED["r"] = r
+        atexit.register(_free)
+        log.info("OpenGL renderer: %s (%s)", r.renderer_string, backend)
+    return r
+
+
+def _free() -> None:
+    r = _SHARED.pop("r", None)
+    if r is not None:
+        try:
+            r.delete()
+        except Exception:  # the GL library may already be unloading at interpreter exit
+            log.debug("GL teardown failed", exc_info=True)
