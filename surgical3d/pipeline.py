@@ -89,12 +89,10 @@ def render_sample(recipe: Recipe, index: int, renderer, work_dir: Path, keep_usd
     if keep_usd is not None:
         stage = build_stage(sample, keep_usd / "textures", stage_path=keep_usd / f"{sample.sample_id}.usda")
         stage.GetRootLayer().Save()
-    else:
-        stage = build_stage(sample, work_dir)
-    eyes = renderer.render_stage(stage)
-    for p in work_dir.glob(f"{sample.sample_id}_*"):
-        p.unlink()
-    return sample, eyes
+        return sample, renderer.render_stage(stage)
+    textures: dict[str, np.ndarray] = {}  # rendered from memory: no texture files
+    stage = build_stage(sample, work_dir, textures=textures)
+    return sample, renderer.render_stage(stage, textures)
 
 
 def encode_row(recipe: Recipe, sample, eyes) -> dict[str, Any]:

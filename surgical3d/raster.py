@@ -484,7 +484,9 @@ class Rasterizer:
             GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
         rgba = self._read(GL.GL_COLOR_ATTACHMENT0, width, height, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, np.uint8, 4)
-        return np.ascontiguousarray(rgba[..., :3]), depth, ids
+        import cv2
+
+        return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), depth, ids
 
     @staticmethod
     def _read(attachment: int, width: int, height: int, fmt: int, gltype: int, dtype, channels: int) -> np.ndarray:

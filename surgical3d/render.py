@@ -219,14 +219,15 @@ def _read_light(prim, light, M: np.ndarray) -> DrawLight:
     return out
 
 
-def stage_to_scene(stage) -> DrawScene:
-    """The stage's visible meshes (in metres, per-corner attributes, triangulated) and lights."""
+def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> DrawScene:
+    """The stage's visible meshes (in metres, per-corner attributes, triangulated) and lights.
+    ``textures`` maps texture paths to sRGB arrays already in memory (else files are read)."""
     from pxr import Usd, UsdGeom, UsdLux
 
     mpu = UsdGeom.GetStageMetersPerUnit(stage)
     scale = np.diag([mpu, mpu, mpu, 1.0])
     scene = DrawScene(meshes=[], lights=[])
-    texture_cache: dict[str, np.ndarray] = {}
+    texture_cache: dict[str, np.ndarray] = dict(textures or {})
     xcache = UsdGeom.XformCache(Usd.TimeCode.Default())
     for prim in stage.Traverse():
         if prim.IsA(UsdGeom.Mesh):
@@ -301,12 +302,13 @@ class StageRenderer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def render_stage(self, stage) -> dict[str, EyeRender]:
-        """Render both eyes of a composed stage (see :func:`surgical3d.compose.stage_cameras`)."""
+    def render_stage(self, stage, textures: dict[str, np.ndarray] | None = None) -> dict[str, EyeRender]:
+        """Render both eyes of a composed stage (see :func:`surgical3d.compose.stage_cameras`);
+        ``textures`` as from :func:`surgical3d.compose.build_stage`."""
         from .compose import stage_cameras
 
         cams = stage_cameras(stage)
-        return self.render_scene(stage_to_scene(stage), cams)
+        return self.render_scene(stage_to_scene(stage, textures), cams)
 
     def render_scene(self, scene: DrawScene, cams: dict[str, dict[str, Any]]) -> dict[str, EyeRender]:
         """Render ``scene`` from each camera: ``cams[eye]`` holds K, cam2world (OpenCV), width,

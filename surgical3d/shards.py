@@ -88,15 +88,26 @@ def schema() -> pa.Schema:
 # Encoding
 
 
+def _png_params(png_compression: int) -> list[int]:
+    """zlib level plus the SUB row filter where OpenCV exposes it: same size as libpng's
+    adaptive filter choice on renders and depth maps, at half the encoding time."""
+    import cv2
+
+    params = [cv2.IMWRITE_PNG_COMPRESSION, png_compression]
+    if hasattr(cv2, "IMWRITE_PNG_FILTER"):
+        params += [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
+    return params
+
+
 def encode_rgb(rgb: np.ndarray, fmt: str = "png", jpeg_quality: int = 95, png_compression: int = 1) -> bytes:
     """8-bit RGB (H, W, 3) → PNG or JPEG bytes."""
     import cv2
 
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
-    bgr = np.ascontiguousarray(rgb[..., ::-1])
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if fmt == "png":
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, png_compression])
+        ok, buf = cv2.imencode(".png", bgr, _png_params(png_compression))
     else:
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
     if not ok:
@@ -110,7 +121,7 @@ def encode_u16(img: np.ndarray, png_compression: int = 1) -> bytes:
 
     if img.dtype != np.uint16 or img.ndim != 2:
         raise ValueError(f"expected (H, W) uint16, got {img.shape} {img.dtype}")
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, png_compression])
+    ok, buf = cv2.imencode(".png", img, _png_params(png_compression))
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
@@ -134,7 +145,7 @@ def decode_image(cell: dict[str, Any] | None, *, flags: int | None = None) -> np
     if img is None:
         raise ValueError("cannot decode image bytes")
     if img.ndim == 3:
-        img = np.ascontiguousarray(img[..., ::-1])
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB if img.shape[2] == 3 else cv2.COLOR_BGRA2RGBA)
     return img
 
 

@@ -56,8 +56,9 @@ _SRGB_LUT = (np.clip(np.where(_L <= 0.0031308, 12.92 * _L, 1.055 * _L ** (1 / 2.
 
 def linear_to_srgb8(lin: np.ndarray) -> np.ndarray:
     """Linear RGB in [0, 1] → uint8 sRGB (through a 4096-entry table)."""
-    idx = (np.clip(lin, 0.0, 1.0) * (_LUT_N - 1) + 0.5).astype(np.int32)
-    return _SRGB_LUT[idx]
+    idx = np.clip(lin, 0.0, 1.0) * np.float32(_LUT_N - 1)
+    idx += 0.5
+    return _SRGB_LUT[idx.astype(np.int32)]
 
 
 def _quantile_mask(field: np.ndarray, fraction: float, softness: float) -> np.ndarray:
@@ -79,19 +80,38 @@ def tissue_texture(
     vessels, fat and blood as ``params`` says. ``mottling`` is used when ``params`` is None.
     Always consumes the same draws from ``rng`` for a given size."""
     p = params or TextureParams(mottling=mottling)
-    m = smooth_field_grid(rng, size, 8, (1.0, 6.0))
-    fine = smooth_field_grid(rng, size, 8, (8.0, 20.0))
-    lin = np.asarray(albedo)[None, None, :] * (1 + p.mottling * (0.8 * m + 0.4 * fine)[..., None])
+    f32 = np.float32
+
+    def field(n_waves, freq):
+        return smooth_field_grid(rng, size, n_waves, freq).astype(f32)
+
+    m = field(8, (1.0, 6.0))
+    fine = field(8, (8.0, 20.0))
+    shade = (0.8 * p.mottling) * m + (0.4 * p.mottling) * fine + 1
     # Vessels: two ridge networks (large and small calibre) where a smooth field crosses zero.
+    lines = []
     for freq, width, weight in (((1.5, 4.0), 0.025, 1.0), ((4.0, 9.0), 0.012, 0.6)):
-        ridge = np.abs(smooth_field_grid(rng, size, 4, freq))
-        line = np.exp(-((ridge / (width * (0.5 + p.vessels))) ** 2)) * weight * min(1.0, 1.5 * p.vessels)
-        lin = lin * (1 - line[..., None] * (1 - VESSEL_TINT))
-    fat = _quantile_mask(smooth_field_grid(rng, size, 6, (1.5, 4.0)), p.fat, 0.15)
-    lin = lin * (1 - fat[..., None]) + FAT_RGB * (1 + 0.1 * m[..., None]) * fat[..., None]
-    blood = _quantile_mask(smooth_field_grid(rng, size, 5, (1.0, 3.0)) + 0.2 * fine, p.blood, 0.05)
-    lin = lin * (1 - blood[..., None]) + BLOOD_RGB * (1 + 0.3 * fine[..., None]) * blood[..., None]
-    return linear_to_srgb8(lin)
+        ridge = field(4, freq)
+        ridge *= f32(1.0 / (width * (0.5 + p.vessels)))
+        np.square(ridge, out=ridge)
+        np.negative(ridge, out=ridge)
+        line = np.exp(ridge, out=ridge)
+        line *= f32(weight * min(1.0, 1.5 * p.vessels))
+        lines.append(line)
+    fat = _quantile_mask(field(6, (1.5, 4.0)), p.fat, 0.15)
+    blood = _quantile_mask(field(5, (1.0, 3.0)) + 0.2 * fine, p.blood, 0.05)
+    # Colour channel by channel on (size, size) planes: numpy is slow on a trailing axis of 3.
+    planes = []
+    for c in range(3):
+        lin = shade * f32(albedo[c])
+        for line in lines:
+            lin *= 1 - line * f32(1 - VESSEL_TINT[c])
+        if p.fat > 0:
+            lin += fat * (f32(FAT_RGB[c]) * (1 + 0.1 * m) - lin)
+        if p.blood > 0:
+            lin += blood * (f32(BLOOD_RGB[c]) * (1 + 0.3 * fine) - lin)
+        planes.append(linear_to_srgb8(lin))
+    return np.stack(planes, axis=-1)
 
 
 def incisions(tex: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:

@@ -33,9 +33,13 @@ def _blackbody_rgb(kelvin: float) -> tuple[float, float, float]:
     return tuple(float(x) for x in rgb / rgb.max())  # type: ignore[return-value]
 
 
-def build_stage(sample: Sample, texture_dir: str | Path, stage_path: str | Path | None = None):
+def build_stage(sample: Sample, texture_dir: str | Path, stage_path: str | Path | None = None,
+                textures: dict[str, np.ndarray] | None = None):
     """The USD stage of ``sample`` (in memory, or at ``stage_path``); textures go to
-    ``texture_dir`` and are referenced by path relative to the stage file when possible."""
+    ``texture_dir`` and are referenced by path relative to the stage file when possible.
+    With ``textures`` (a dict, for an in-memory stage rendered at once) nothing is written:
+    each texture's sRGB array goes into it under the path the stage references, for
+    :meth:`surgical3d.render.StageRenderer.render_stage` to take instead of the file."""
     import cv2
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdSemantics, UsdShade, Vt
 
@@ -97,8 +101,11 @@ def build_stage(sample: Sample, texture_dir: str | Path, stage_path: str | Path 
                 key = id(part.texture)
                 if key not in written:
                     tex_path = texture_dir / f"{sample.sample_id}_{mat_name}.png"
-                    cv2.imwrite(str(tex_path), part.texture[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                    if textures is None:
+                        cv2.imwrite(str(tex_path), part.texture[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
                     written[key] = tex_ref(tex_path)
+                    if textures is not None:
+                        textures[written[key]] = part.texture
                 reader = UsdShade.Shader.Define(stage, f"/World/Looks/{mat_name}/stReader")
                 reader.CreateIdAttr("UsdPrimvarReader_float2")
                 reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
