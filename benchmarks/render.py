@@ -142,9 +142,10 @@ def _pyrender_scene(pyrender, scene):
     return out
 
 
-def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str, executor: str = "local") -> dict:
+def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str, executor: str = "local",
+         samples: int = 0) -> dict:
     cmd = [sys.executable, __file__, "--inner", "--size", size, "--backend", backend, "--samples",
-           str(args.samples), "--workers", str(workers), "--recipe", recipe, "--executor", executor]
+           str(samples or args.samples), "--workers", str(workers), "--recipe", recipe, "--executor", executor]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr}")
@@ -186,8 +187,15 @@ def main() -> None:
                       f"ray / --workers 2 = {r['pipeline_w2_s'] / w2:.2f}x (cluster start-up {r['ray_start_s']:.1f} s "
                       "not included)", flush=True)
             if args.project:
-                print(f"{'':>10} {backend:>7} projected time for {args.project} pairs with 2 workers: "
-                      f"{args.project * w2 / n / 3600:.1f} h", flush=True)
+                # Start-up (pool, imports, shader compilation) and the last shard's tail are paid
+                # once: the marginal rate between n and 4n pairs is what 30,000 pairs cost.
+                big = 4 * n
+                w2_big = _run(args, size, backend, 2, args.recipe, samples=big)["pipeline_w2_s"]
+                marginal = (w2_big - w2) / (big - n)
+                total = w2 + (args.project - n) * marginal
+                print(f"{'':>10} {backend:>7} 2 workers, {big} pairs: {big / w2_big:.2f} pairs/s; marginal "
+                      f"{1 / marginal:.2f} pairs/s -> {args.project} pairs in {total / 3600:.2f} h "
+                      f"(start-up {w2 - n * marginal:.1f} s)", flush=True)
 
 
 if __name__ == "__main__":

@@ -45,8 +45,10 @@ def vignette(rgb: np.ndarray, K: np.ndarray, strength: float, offset_y: float = 
     if strength <= 0:
         return rgb
     H, W = rgb.shape[:2]
+    import cv2
+
     gain = vignette_gain(K, W, H, strength, offset_y)
-    return _f32(rgb) * gain[..., None]
+    return cv2.multiply(_f32(rgb), cv2.cvtColor(gain, cv2.COLOR_GRAY2RGB))
 
 
 # Sensor noise comes from a table of the 256 mid-quantiles of N(0, 1) indexed by random bytes:
@@ -126,14 +128,14 @@ def specular_bloom(rgb: np.ndarray, strength: float, threshold: float = 0.9) -> 
     lum -= t0
     lum *= np.float32(1.0 / ((1 - threshold) * 255 + 1e-6))
     np.clip(lum, 0, 1, out=lum)
-    bright = img * lum[..., None]
+    bright = cv2.multiply(img, cv2.cvtColor(lum, cv2.COLOR_GRAY2RGB))
     H, W = rgb.shape[:2]
     f = 8 if min(H, W) >= 64 else 1
     small = cv2.resize(bright, (max(1, W // f), max(1, H // f)), interpolation=cv2.INTER_AREA) if f > 1 else bright
     glow = cv2.GaussianBlur(small, (0, 0), max(1.0, 0.01 * W) / f)
     if f > 1:
         glow = cv2.resize(glow, (W, H), interpolation=cv2.INTER_LINEAR)
-    return cv2.scaleAdd(glow, float(strength), img)
+    return cv2.addWeighted(img, 1.0, glow, float(strength), 0.0)
 
 
 def smoke(rgb: np.ndarray, density: float, seed: int) -> np.ndarray:

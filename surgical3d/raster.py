@@ -45,6 +45,7 @@ uniform mat4 V;
 out vec3 w_pos;
 out vec3 w_nrm;
 out vec2 uv;
+invariant gl_Position;  // the depth pre-pass and the shading pass must agree bit for bit
 void main() {
     vec4 p = M * vec4(position, 1.0);
     w_pos = p.xyz;
@@ -146,6 +147,11 @@ void main() {
     out_depth = 1.0 / gl_FragCoord.w;
     out_id = instance_id;
 }
+"""
+
+
+DEPTH_FRAG = """#version 330 core
+void main() {}
 """
 
 
@@ -282,7 +288,9 @@ class Rasterizer:
         self.backend = backend
         self._platform = _create_platform(backend)
         self.program = _link(VERT, SURFACE_FRAG.replace("MAX_LIGHTS", str(MAX_LIGHTS)))
+        self.depth_program = _link(VERT, DEPTH_FRAG)
         self._loc: dict[str, int] = {}
+        self._depth_loc = {n: GL.glGetUniformLocation(self.depth_program, n) for n in ("M", "P", "V")}
         self._fbo: dict[tuple, tuple[int, list[int]]] = {}
         self.renderer_string = GL.glGetString(GL.GL_RENDERER).decode(errors="replace")
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
@@ -407,6 +415,27 @@ class Rasterizer:
             GL.glUniform4f(self.loc(f"light_shape[{i}]"), float(lt.cos_outer), float(lt.cos_inner),
                            float(lt.focus), 1.0 if lt.kind == "distant" else 0.0)
 
+    def _depth_prepass(self, items: list[dict[str, Any]], P: np.ndarray, world2cam: np.ndarray) -> None:
+        """Fill the depth buffer only, so the shading pass (depth test LEQUAL, no depth writes)
+        shades each pixel once: scenes have ~1.6 fragments per covered pixel."""
+        from OpenGL import GL
+
+        GL.glUseProgram(self.depth_program)
+        loc = self._depth_loc
+        GL.glUniformMatrix4fv(loc["P"], 1, GL.GL_TRUE, P.astype(np.float32))
+        GL.glUniformMatrix4fv(loc["V"], 1, GL.GL_TRUE, world2cam.astype(np.float32))
+        GL.glBindVertexArray(self._vao)
+        GL.glDisableVertexAttribArray(1)
+        GL.glDisableVertexAttribArray(2)
+        for it in items:
+            GL.glUniformMatrix4fv(loc["M"], 1, GL.GL_TRUE, it["M"])
+            GL.glBindBuffer(GL.GL_ARRAY_BUFFER, it["bufs"][0])
+            GL.glEnableVertexAttribArray(0)
+            GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 0, None)
+            GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, it["bufs"][3])
+            GL.glDrawElements(GL.GL_TRIANGLES, it["count"], GL.GL_UNSIGNED_INT, None)
+        GL.glUseProgram(self.program)
+
     def _draw_items(self, items: list[dict[str, Any]], world2cam: np.ndarray) -> None:
         from OpenGL import GL
 
@@ -465,7 +494,14 @@ class Rasterizer:
         GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
         GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
         GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
+        GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
+        self._depth_prepass(items, P, world2cam)
+        GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
+        GL.glDepthFunc(GL.GL_LEQUAL)
+        GL.glDepthMask(GL.GL_FALSE)
         self._draw_items(items, world2cam)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDepthMask(GL.GL_TRUE)
         depth = self._read(GL.GL_COLOR_ATTACHMENT1, width, height, GL.GL_RED, GL.GL_FLOAT, np.float32, 1)
         ids = self._read(GL.GL_COLOR_ATTACHMENT2, width, height, GL.GL_RED_INTEGER, GL.GL_UNSIGNED_SHORT,
                          np.uint16, 1)

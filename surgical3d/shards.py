@@ -129,8 +129,9 @@ def encode_u16(img: np.ndarray, png_compression: int = 1) -> bytes:
 
 def quantize_depth(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
     """Metres (H, W) → uint16 steps of ``depth_scale``; depths beyond the range become 0 (none)."""
-    q = np.rint(depth_m.astype(np.float64) / depth_scale)
-    q[(q > 65535) | ~np.isfinite(q) | (q < 0)] = 0
+    q = np.divide(depth_m, depth_scale, dtype=np.float64)
+    np.rint(q, out=q)
+    q[~(q <= 65535) | (q < 0)] = 0  # ~(q <= 65535) also catches NaN
     return q.astype(np.uint16)
 
 

@@ -82,9 +82,9 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (N, 3)."""
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(vn, faces[:, k], fn)
+    idx = faces.ravel()
+    n = len(vertices)
+    vn = np.stack([np.bincount(idx, np.repeat(fn[:, c], 3), minlength=n) for c in range(3)], axis=1)
     norm = np.linalg.norm(vn, axis=1, keepdims=True)
     return vn / np.maximum(norm, 1e-30)
 
@@ -149,11 +149,16 @@ def cube_sphere(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def welded_normals(vertices: np.ndarray, faces: np.ndarray, decimals: int = 10) -> np.ndarray:
     """Vertex normals with coincident vertices (UV seams) sharing one normal, so seams do not
     show in the shading."""
-    uniq, inv = np.unique(np.round(vertices, decimals), axis=0, return_inverse=True)
-    inv = inv.ravel()
-    if len(uniq) == len(vertices):
+    key = np.round(vertices, decimals)
+    order = np.lexsort(key.T[::-1])
+    ks = key[order]
+    new = np.ones(len(ks), bool)
+    new[1:] = np.any(ks[1:] != ks[:-1], axis=1)
+    if new.all():
         return vertex_normals(vertices, faces)
-    return vertex_normals(uniq, inv[faces])[inv]
+    inv = np.empty(len(ks), np.int64)
+    inv[order] = np.cumsum(new) - 1
+    return vertex_normals(ks[new], inv[faces])[inv]
 
 
 def make_part(

@@ -178,10 +178,11 @@ def _yaw(theta: float, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def _floor_height(floor: Instance | None, xy: np.ndarray) -> float:
+def _floor_height(floor: Instance | None, xy: np.ndarray, floor_v: np.ndarray | None = None) -> float:
+    """Height of the floor vertex nearest to ``xy`` (``floor_v``: its world vertices, if known)."""
     if floor is None:
         return 0.0
-    v = coverage.world_vertices(floor)
+    v = coverage.world_vertices(floor) if floor_v is None else floor_v
     return float(v[np.argmin(np.sum((v[:, :2] - xy) ** 2, axis=1)), 2])
 
 
@@ -199,11 +200,12 @@ def _rest_on_floor(
     spots where its footprint overlaps the organs already placed by at most 35 % of the smaller
     radius (organs lie side by side; interpenetrating ones make slivers no real view shows)."""
     others = [_footprint(p) for p in placed]
+    floor_v = coverage.world_vertices(floor) if floor is not None else None
     best, best_overlap = np.eye(4), np.inf
     for _ in range(12):
         xy = rng.uniform(-a.spread_m, a.spread_m, 2) if a.placement == "surface" else np.zeros(2)
         heading = rng.uniform(0, 2 * math.pi)
-        z = _floor_height(floor, xy) - 0.003 if floor is not None else 0.0
+        z = _floor_height(floor, xy, floor_v) - 0.003 if floor is not None else 0.0
         T = _yaw(heading, np.array([xy[0], xy[1], z]))
         inst.object2world = T
         c, rad = _footprint(inst)
