@@ -29,12 +29,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _recipe(size: str, samples: int, recipe: str):
+def _recipe(size: str, samples: int, recipe: str, per_shard: int = 2):
     from surgical3d.recipe import load_recipe
 
     w, h = size.split("x")
     return load_recipe(ROOT / recipe, overrides=[f"render.width={w}", f"render.height={h}",
-                                                 f"render.num_samples={samples}", "render.samples_per_shard=2"])
+                                                 f"render.num_samples={samples}",
+                                                 f"render.samples_per_shard={per_shard}"])
 
 
 def inner(args: argparse.Namespace) -> None:
@@ -46,7 +47,7 @@ def inner(args: argparse.Namespace) -> None:
     from surgical3d.stereo_rig import CV_TO_GL
 
     select_backend(args.backend)
-    recipe = _recipe(args.size, args.samples, args.recipe)
+    recipe = _recipe(args.size, args.samples, args.recipe, args.per_shard)
     result: dict[str, float | str | int] = {"size": args.size, "backend": args.backend, "samples": args.samples}
     if args.workers:
         if args.executor == "ray":
@@ -143,9 +144,10 @@ def _pyrender_scene(pyrender, scene):
 
 
 def _run(args: argparse.Namespace, size: str, backend: str, workers: int, recipe: str, executor: str = "local",
-         samples: int = 0) -> dict:
+         samples: int = 0, per_shard: int = 2) -> dict:
     cmd = [sys.executable, __file__, "--inner", "--size", size, "--backend", backend, "--samples",
-           str(samples or args.samples), "--workers", str(workers), "--recipe", recipe, "--executor", executor]
+           str(samples or args.samples), "--workers", str(workers), "--recipe", recipe, "--executor", executor,
+           "--per-shard", str(per_shard)]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{res.stderr}")
@@ -164,6 +166,7 @@ def main() -> None:
     p.add_argument("--backend", help=argparse.SUPPRESS)
     p.add_argument("--workers", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--executor", default="local", help=argparse.SUPPRESS)
+    p.add_argument("--per-shard", type=int, default=2, help=argparse.SUPPRESS)
     p.add_argument("--ray", action="store_true", help="also time the Ray executor (local 2-CPU cluster) vs --workers 2")
     args = p.parse_args()
     if args.inner:
@@ -187,13 +190,17 @@ def main() -> None:
                       f"ray / --workers 2 = {r['pipeline_w2_s'] / w2:.2f}x (cluster start-up {r['ray_start_s']:.1f} s "
                       "not included)", flush=True)
             if args.project:
-                # Start-up (pool, imports, shader compilation) and the last shard's tail are paid
-                # once: the marginal rate between n and 4n pairs is what 30,000 pairs cost.
-                big = 4 * n
-                w2_big = _run(args, size, backend, 2, args.recipe, samples=big)["pipeline_w2_s"]
+                # Start-up (pool, imports, shader compilation) is paid once and each shard's
+                # last sample has nothing to overlap its encoding with: the marginal rate between
+                # n and 4n pairs, in shards of n / 2 pairs (the recipe's own are 100), is what
+                # 30,000 pairs cost.
+                per_shard, big = max(2, n // 2), 4 * n
+                w2 = _run(args, size, backend, 2, args.recipe, samples=n, per_shard=per_shard)["pipeline_w2_s"]
+                w2_big = _run(args, size, backend, 2, args.recipe, samples=big, per_shard=per_shard)["pipeline_w2_s"]
                 marginal = (w2_big - w2) / (big - n)
                 total = w2 + (args.project - n) * marginal
-                print(f"{'':>10} {backend:>7} 2 workers, {big} pairs: {big / w2_big:.2f} pairs/s; marginal "
+                print(f"{'':>10} {backend:>7} 2 workers, {big} pairs in shards of {per_shard}: "
+                      f"{big / w2_big:.2f} pairs/s; marginal "
                       f"{1 / marginal:.2f} pairs/s -> {args.project} pairs in {total / 3600:.2f} h "
                       f"(start-up {w2 - n * marginal:.1f} s)", flush=True)
 

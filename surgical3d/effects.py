@@ -27,14 +27,13 @@ def vignette_gain(K: np.ndarray, width: int, height: int, strength: float, offse
     u2 = (((np.arange(width) - K[0, 2]) / K[0, 0]) ** 2).astype(np.float32)
     v2 = (((np.arange(height) - K[1, 2] - offset_y * height) / K[1, 1]) ** 2).astype(np.float32)
     corner = 1.0 / (1.0 + max(u2[0], u2[-1]) + max(v2[0], v2[-1])) ** 2
-    g = np.add.outer(v2, u2)
-    g += 1.0
+    g = np.add.outer(v2 + np.float32(1.0), u2)
     np.square(g, out=g)
-    np.reciprocal(g, out=g)  # cos^4 of the ray angle
-    scale = np.float32(strength / max(1.0 - corner, 1e-9))
-    g -= 1.0
-    g *= scale
-    g += 1.0
+    np.reciprocal(g, out=g)  # cos^4 of the ray angle, f
+    # 1 - s (1 - f) / (1 - corner) = a f + (1 - a) with a = s / (1 - corner)
+    a = np.float32(strength / max(1.0 - corner, 1e-9))
+    g *= a
+    g += np.float32(1.0) - a
     return g
 
 
@@ -121,15 +120,18 @@ def specular_bloom(rgb: np.ndarray, strength: float, threshold: float = 0.9) -> 
     import cv2
 
     img = _f32(rgb)
-    lum = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    H, W = rgb.shape[:2]
+    # Highlights are found at half resolution (2x2 averages: a one-pixel glint's glow is
+    # invisible anyway), then area-averaged to 1/8 for the blur.
+    half = cv2.resize(img, (W // 2, H // 2), interpolation=cv2.INTER_AREA) if min(H, W) >= 64 else img
+    lum = cv2.cvtColor(half, cv2.COLOR_RGB2GRAY)
     t0 = threshold * 255
     if lum.max() <= t0:
         return img
     lum -= t0
     lum *= np.float32(1.0 / ((1 - threshold) * 255 + 1e-6))
     np.clip(lum, 0, 1, out=lum)
-    bright = cv2.multiply(img, cv2.cvtColor(lum, cv2.COLOR_GRAY2RGB))
-    H, W = rgb.shape[:2]
+    bright = cv2.multiply(half, cv2.cvtColor(lum, cv2.COLOR_GRAY2RGB))
     f = 8 if min(H, W) >= 64 else 1
     small = cv2.resize(bright, (max(1, W // f), max(1, H // f)), interpolation=cv2.INTER_AREA) if f > 1 else bright
     glow = cv2.GaussianBlur(small, (0, 0), max(1.0, 0.01 * W) / f)
