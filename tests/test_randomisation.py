@@ -63,7 +63,8 @@ def test_rig_light_and_artefact_draws_stay_inside_and_cover_the_recipe_ranges():
     _covered([d["convergence_deg"] for d in rigs], *cam.convergence_deg.bounds)
     _covered([d["distortion_k1"] for d in rigs], -0.3, 0.0)
     assert {d["scope_angle_deg"] for d in rigs} == {0.0, 30.0}
-    for key in ("intensity", "exposure_ev", "cone_angle_deg", "softness", "offset_m", "color_temperature_k"):
+    for key in ("intensity", "exposure_ev", "cone_angle_deg", "softness", "offset_m", "color_temperature_k",
+                "falloff_exponent"):
         _covered([d[key] for d in lights], *getattr(lc, key).bounds)
     assert {d["fill_count"] for d in lights} == {0.0, 1.0, 2.0}
     for key in ("vignetting", "noise_std", "specular_bloom"):
