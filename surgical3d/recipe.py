@@ -204,6 +204,7 @@ class CameraConfig:
     and stored in ``params`` only, for users who distort the pairs themselves (raw-mode
     augmentation), so the stored depth, K and poses always agree with the pixels."""
 
+    resolution_scale: Dist = Dist.constant(1.0)  # per-sample size: render.width/height times this
     hfov_deg: Dist = Dist("uniform", (55.0, 75.0))  # horizontal field of view of the left eye
     fy_over_fx: Dist = Dist("uniform", (0.998, 1.002))
     cx_offset: Dist = Dist("uniform", (-0.05, 0.05))  # principal point shift, fraction of width
@@ -227,6 +228,7 @@ class CameraConfig:
     max_instrument_fraction: float = 0.5  # ... or more instrument than this
 
     def validate(self) -> None:
+        _check_range("scene.camera.resolution_scale", self.resolution_scale, 0.05, 1.0, "must lie in [0.05, 1]")
         _check_range("scene.camera.hfov_deg", self.hfov_deg, 1.0, 170.0, "must lie in [1, 170] degrees")
         _check_range("scene.camera.fy_over_fx", self.fy_over_fx, 0.5, 2.0, "must lie in [0.5, 2]")
         _check_range("scene.camera.cx_offset", self.cx_offset, -0.4, 0.4, "must lie in [-0.4, 0.4]")

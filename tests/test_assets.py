@@ -164,3 +164,49 @@ def test_bad_user_meshes_are_named(tmp_path):
     )
     with pytest.raises(AssetError, match="mesh file not found"):
         load_mesh(tmp_path / "nope.obj", 1.0, (0.5, 0.5, 0.5), 0.5)
+
+
+def test_blood_stains_user_meshes_and_instrument_shafts_but_never_geometry(tmp_path):
+    """With blood on, a user mesh (a scanned organ) and the instruments' plastic shafts get blood
+    stains in their textures over about the drawn coverage; bare-metal parts and every vertex
+    stay as they were."""
+    from surgical3d.assets.textures import BLOOD_RGB
+    from surgical3d.compose import draw_sample
+    from surgical3d.recipe import loads_recipe
+
+    sphere = __import__("trimesh").creation.icosphere(subdivisions=3, radius=2.0)
+    sphere.export(tmp_path / "organ.obj")
+    text = f"""[render]
+width = 64
+height = 48
+[scene]
+template = "empty"
+[scene.camera]
+working_distance_m = 0.1
+min_tissue_fraction = 0.0
+max_instrument_fraction = 1.0
+[scene.effects]
+blood_fraction = BLOOD
+blood_coverage = 0.3
+[[scene.assets]]
+kind = "mesh"
+path = "{tmp_path / 'organ.obj'}"
+units = "cm"
+[[scene.assets]]
+kind = "instrument"
+placement = "near_target"
+"""
+    wet = draw_sample(loads_recipe(text.replace("BLOOD", "1.0"), path=tmp_path / "r.toml"), 0)
+    dry = draw_sample(loads_recipe(text.replace("BLOOD", "0.0"), path=tmp_path / "r.toml"), 0)
+    blood_srgb = (BLOOD_RGB ** (1 / 2.2) * 255).astype(int)
+    for iw, idry in zip(wet.instances, dry.instances, strict=True):
+        for pw, pd in zip(iw.parts, idry.parts, strict=True):
+            np.testing.assert_array_equal(pw.vertices, pd.vertices)
+            np.testing.assert_array_equal(pw.faces, pd.faces)
+            if pw.metallic >= 0.5:
+                assert pw.texture is None and pd.texture is None
+                continue
+            assert pw.texture is not None and pd.texture is None  # neither had a texture before
+            near_blood = np.abs(pw.texture.astype(int) - blood_srgb).max(-1) < 40
+            share = near_blood.mean()
+            assert (0.1 < share < 0.4) if iw.class_name == "mesh" else (0.03 < share < 0.25), (iw.class_name, share)

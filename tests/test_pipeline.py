@@ -19,6 +19,7 @@ from conftest import cli as _cli
 from conftest import shard_bytes as _shard_bytes
 from typer.testing import CliRunner
 
+from surgical3d import shards
 from surgical3d.cli import app
 
 
@@ -228,3 +229,37 @@ def test_set_overrides_reach_every_worker_and_the_rows(tmp_path):
     (out / "surgical3d.json").unlink()
     assert _cli("finalize", str(out)).returncode == 0
     assert (out / "surgical3d.json").read_text() == before
+
+
+def test_per_sample_resolution_varies_and_each_row_stays_exact(tmp_path):
+    """scene.camera.resolution_scale draws each pair's size; every row's images, depth and K
+    agree with its own width x height, the data validate and load, and the other draws stay as
+    they were with a constant scale."""
+    from surgical3d.compose import draw_sample
+    from surgical3d.data import StereoPairs
+    from surgical3d.recipe import load_recipe
+
+    out = tmp_path / "mixed"
+    sets = ["render.width=256", "render.height=192", "render.samples_per_shard=3",
+            "scene.camera.resolution_scale={choice=[1.0, 0.625]}"]
+    args = [a for s in sets for a in ("--set", s)]
+    res = _cli("-q", "render", "--recipe", str(QUICKSTART), "--out", str(out), "--num-samples", "6", *args)
+    assert res.returncode == 0, res.stderr
+    rows = [r for p in sorted((out / "data").glob("*.parquet")) for r in pq.read_table(p).to_pylist()]
+    assert {(r["width"], r["height"]) for r in rows} == {(256, 192), (160, 120)}
+    for r in rows:
+        for eye in ("left", "right"):
+            img = shards.decode_image(r[f"{eye}_image"])
+            depth = shards.decode_image(r[f"{eye}_depth"])
+            assert img.shape == (r["height"], r["width"], 3) and depth.shape == (r["height"], r["width"])
+        K = np.array(r["left_K"]).reshape(3, 3)
+        assert 0 < K[0, 2] < r["width"] and 0 < K[1, 2] < r["height"]
+        assert json.loads(r["params"])["camera"]["width"] == r["width"]
+    assert _cli("validate", str(out)).returncode == 0
+    v1, v2 = StereoPairs(out, split="train", resolution=(160, 120))[0]
+    assert v1["img"].shape[-2:] == v2["img"].shape[-2:] == (120, 160)
+    # A constant scale draws nothing from the sample's own generator: the scenes are unchanged.
+    fixed = load_recipe(QUICKSTART, overrides=sets[:2])
+    same = load_recipe(QUICKSTART, overrides=[*sets[:2], "scene.camera.resolution_scale=1.0"])
+    a, b = draw_sample(fixed, 3), draw_sample(same, 3)
+    assert a.params == b.params

@@ -76,8 +76,11 @@ def test_sgbm_labels_every_layout_close_to_ground_truth(pairs, tmp_path, layout)
     assert kept.size > 0.2 * len(pairs) * pairs[0].depth_m.size
     assert np.median(kept) < 0.02
     assert kept.mean() < 0.06
-    assert kept.mean() < 0.8 * every.mean()  # the filter helps
-    assert np.mean(kept > 0.05) < np.mean(every > 0.05)
+    # The filter helps: lower mean error and fewer gross errors (measured: mean 3.9 % vs 4.5 %,
+    # > 5 % off on 19 % vs 24 % of pixels; the renders before the own rasteriser gave 5.3 % vs
+    # 8.4 %, 21 % vs 28 %: SGBM itself does better on them now, the filter's share is smaller).
+    assert kept.mean() < 0.9 * every.mean()
+    assert np.mean(kept > 0.05) < 0.9 * np.mean(every > 0.05)
 
 
 def test_lossy_video_still_labels_and_validates(pairs, tmp_path):

@@ -114,6 +114,22 @@ def tissue_texture(
     return np.stack(planes, axis=-1)
 
 
+def blood_stains(rng: np.random.Generator, texture: np.ndarray | None, albedo, coverage: float,
+                 size: int = 128) -> np.ndarray:
+    """``texture`` (sRGB uint8; None: a flat one of linear ``albedo``, ``size`` texels) with
+    blood stains over about ``coverage`` of it, as on tissue textures (for user meshes and
+    instrument shafts). Always consumes the same draws from ``rng``."""
+    if texture is None:
+        texture = np.broadcast_to(linear_to_srgb8(np.asarray(albedo, np.float32)), (size, size, 3))
+    h, w = texture.shape[:2]
+    field = smooth_field_grid(rng, max(h, w), 5, (1.0, 3.0)).astype(np.float32)[:h, :w]
+    fine = smooth_field_grid(rng, max(h, w), 8, (8.0, 20.0)).astype(np.float32)[:h, :w]
+    blood = _quantile_mask(field + 0.2 * fine, coverage, 0.05)[..., None]
+    lin = (texture.astype(np.float32) / 255.0) ** 2.2  # close enough to sRGB's curve for a stain
+    lin = lin * (1 - blood) + BLOOD_RGB.astype(np.float32) * (1 + 0.3 * fine[..., None]) * blood
+    return linear_to_srgb8(lin)
+
+
 def incisions(tex: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:
     """Draw ``n`` dark incision lines (a suture-pad's cuts) onto an sRGB texture, in place."""
     import cv2

@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import stereo_rig
 from ..assets import DEFAULT_ALBEDO, GENERATORS, OBJECT_KINDS, TOOL_KINDS, GenOptions, Part, load_mesh
+from ..assets.textures import blood_stains
 from ..errors import RecipeError
 from ..recipe import UNITS_M, AssetConfig, CameraConfig, EffectsConfig, LightConfig, Recipe
 from . import coverage
@@ -24,6 +25,18 @@ MAX_POSE_TRIES = 50
 MAX_TOOL_TRIES = 20
 TARGET_RADIUS_M = 0.08  # look-at points lie within this of the scene centre (x and y)
 SCOPE_LENGTH_M = 0.12  # scope shaft checked for tissue behind the lens
+
+
+def sample_resolution(recipe: Recipe, index: int) -> tuple[int, int, float]:
+    """(width, height, scale) of sample ``index``: ``render.width`` / ``render.height`` times
+    ``scene.camera.resolution_scale``, rounded to even sizes (at least 16). Drawn from its own
+    stream, ``default_rng([seed, index, 1])``, so a constant scale leaves every other draw as it
+    was; intrinsics are drawn relative to the size (field of view, principal point fractions)."""
+    r = recipe.render
+    scale = recipe.scene.camera.resolution_scale.sample(np.random.default_rng([r.seed, index, 1]))
+    W = max(16, 2 * round(r.width * scale / 2))
+    H = max(16, 2 * round(r.height * scale / 2))
+    return W, H, float(scale)
 
 
 def draw_rig(cam: CameraConfig, W: int, H: int, rng: np.random.Generator) -> dict[str, Any]:
@@ -148,6 +161,14 @@ def draw_asset(a: AssetConfig, rng: np.random.Generator, recipe: Recipe, blood: 
             **tex,
         )
         parts = GENERATORS[a.kind](rng, rec["scale"], albedo, rough, opts)
+    # Blood on user meshes (scanned organs) and instrument shafts, as the tissue textures have it.
+    # Bare-metal parts (jaws, wrist) stay clean: staining them needs a metallic map.
+    stain_rng = np.random.default_rng(int(rng.integers(2**31)))
+    if blood > 0 and (a.kind == "mesh" or a.kind in TOOL_KINDS):
+        stained = [p for p in parts if p.metallic < 0.5]
+        for p in stained:
+            p.texture = blood_stains(stain_rng, p.texture, p.albedo, blood * (1.0 if a.kind == "mesh" else 0.5))
+        rec["blood_stained_parts"] = float(len(stained))
     # The wet film: a clear-coat lobe over the base GGX lobe, with the tissue's refractive index.
     rec["ior"] = a.ior.sample(rng)
     for p in parts:
@@ -285,7 +306,7 @@ def draw_sample(recipe: Recipe, index: int) -> Sample:
     """
     r, cam = recipe.render, recipe.scene.camera
     rng = sample_rng(r.seed, index)
-    W, H = r.width, r.height
+    W, H, scale = sample_resolution(recipe, index)
     template = template_path(recipe.scene.template)
     rig = draw_rig(cam, W, H, rng)
     effects = draw_effects(recipe.scene.effects, rng)
@@ -426,6 +447,7 @@ def draw_sample(recipe: Recipe, index: int) -> Sample:
 
     sid = sample_id(recipe, index)
     cam_rec = {k: v for k, v in rig.items() if k not in ("K_left", "K_right", "T_left_right")}
+    cam_rec.update({"resolution_scale": scale, "width": W, "height": H})
     cam_rec.update(
         {
             "working_distance_m": wd,

@@ -72,12 +72,17 @@ def split_frame(frame: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]
     raise ValueError(f"not a single-frame layout: {layout}")
 
 
-def _halves_similarity(a: np.ndarray, b: np.ndarray, max_shift: int = 8) -> float:
-    """Best normalised correlation of two grey images over small horizontal shifts."""
+def _halves_similarity(a: np.ndarray, b: np.ndarray, max_shift: int = 16) -> float:
+    """Best normalised correlation of two grey images over horizontal shifts up to 1/6 of the
+    width (disparities of close-range endoscopy), on their detail (each minus its blur): the
+    endoscope light's smooth falloff, which any two halves of one image share, must not pass
+    for a stereo pair."""
     import cv2
 
     a = cv2.resize(a, (96, 64), interpolation=cv2.INTER_AREA).astype(np.float32)
     b = cv2.resize(b, (96, 64), interpolation=cv2.INTER_AREA).astype(np.float32)
+    a = a - cv2.GaussianBlur(a, (0, 0), 4.0)
+    b = b - cv2.GaussianBlur(b, (0, 0), 4.0)
     best = -1.0
     for s in range(-max_shift, max_shift + 1):
         x = a[:, max(0, s) : 96 + min(0, s)]
