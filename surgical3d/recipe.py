@@ -304,7 +304,7 @@ class AssetConfig:
     path: str = ""  # for kind = "mesh": file, relative to the recipe
     units: str = "m"  # units of the file: m | cm | mm
     up_axis: str = "auto"  # for kind = "mesh": auto | x | y | z
-    placement: str = "surface"  # surface | center | near_target
+    placement: str = "surface"  # surface | center | near_target | in_jaws (a needle, held by a tool)
     spread_m: float = 0.05  # surface placement: x and y drawn in [-spread, spread]
     albedo: tuple[tuple[float, float], ...] = ()  # linear RGB ranges [[r0,r1],[g0,g1],[b0,b1]]
     roughness: Dist = Dist("uniform", (0.3, 0.7))  # base GGX roughness
@@ -332,6 +332,8 @@ class AssetConfig:
             raise RecipeError(f"{key}.up_axis", self.up_axis, f"must be one of {list(UP_AXES)}")
         if self.placement not in PLACEMENTS:
             raise RecipeError(f"{key}.placement", self.placement, f"must be one of {list(PLACEMENTS)}")
+        if self.placement == "in_jaws" and self.kind != "suture_needle":
+            raise RecipeError(f"{key}.placement", self.placement, "only a suture_needle can be held in the jaws")
         if not 0.0 <= self.spread_m <= 0.5:
             raise RecipeError(f"{key}.spread_m", self.spread_m, "must lie in [0, 0.5] m")
         if not 0 <= self.texture_size <= 4096:
@@ -361,7 +363,7 @@ class AssetConfig:
         return self.name or self.kind
 
 
-PLACEMENTS = ("surface", "center", "near_target")
+PLACEMENTS = ("surface", "center", "near_target", "in_jaws")
 UNITS_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 
 

@@ -194,3 +194,34 @@ def test_shipped_recipes_render_geometrically_exact_pairs(name, renderer_factory
     assert chk.covisible > 0.4 * L.depth_m.size
     assert chk.agree_fraction >= 0.999, (name, chk.agree_fraction)
     np.testing.assert_allclose(R.cam2world, L.cam2world @ s.T_left_right, atol=1e-6)
+
+
+def test_knot_tying_needle_is_held_between_the_drivers_jaws():
+    """placement = "in_jaws": the needle lies across the needle driver's jaws, touching both
+    (within 1 mm, vertex to vertex) and clear of its shaft; without an instrument in the scene it
+    falls back to lying on the tissue."""
+    r = load_recipe(ROOT / "recipes" / "knot_tying.toml", overrides=SMALL)
+    for i in range(3):
+        s = draw_sample(r, i)
+        rec = next(p for p in s.params["instances"] if p["class"] == "suture_needle")
+        tool = next(t for t in s.instances if t.instance_id == rec["held_by"])
+        assert tool.class_name == "large_needle_driver"
+        needle = next(t for t in s.instances if t.class_name == "suture_needle")
+        nv = stereo_rig.transform(needle.object2world, needle.parts[0].vertices)
+        dist = {}
+        for p in tool.parts:
+            tv = stereo_rig.transform(tool.object2world, p.vertices)
+            dist[p.name] = np.sqrt(((nv[:, None] - tv[None]) ** 2).sum(-1)).min()
+        assert dist["jaw_upper"] < 1e-3 and dist["jaw_lower"] < 1e-3, dist
+        assert dist["shaft"] > 5e-3, dist
+    alone = loads_recipe(
+        (ROOT / "recipes" / "knot_tying.toml").read_text().replace('kind = "large_needle_driver"', 'kind = "peg"'),
+        path=ROOT / "recipes" / "knot_tying.toml", overrides=SMALL)
+    rec = next(p for p in draw_sample(alone, 0).params["instances"] if p["class"] == "suture_needle")
+    assert "held_by" not in rec and "position_m" in rec
+
+
+def test_only_a_needle_can_be_held_in_the_jaws():
+    with pytest.raises(RecipeError) as e:
+        loads_recipe('[[scene.assets]]\nkind = "peg"\nplacement = "in_jaws"\n', path="r.toml")
+    assert str(e.value) == "r.toml: scene.assets[0].placement = 'in_jaws': only a suture_needle can be held in the jaws"

@@ -99,6 +99,30 @@ def build_tool(
     return parts
 
 
+def hold_in_jaws(part: Part, tool_meta: dict[str, float], scale: float) -> Part:
+    """``part`` (a suture needle from :func:`gen_suture_needle`, in its own frame) moved into
+    the frame of the instrument whose shaft part's ``meta`` is ``tool_meta``: the wire a third
+    of the way from the swage end lies across the jaws, between them, 30 % of the jaw length
+    from the tip, the needle's plane square to the jaws (how a driver holds a needle)."""
+    spec = TOOLS[list(TOOLS)[int(tool_meta["tool_index"])]]
+    R_n = part.meta["arc_length_m"] / math.pi
+    a = math.pi / 3  # the grip, from the swage end (a = 0) towards the point (a = pi)
+    grip_n = np.array([R_n * math.cos(a), R_n * math.sin(a) - R_n / 2, part.meta["wire_diameter_m"] / 2])
+    tangent = np.array([-math.sin(a), math.cos(a), 0.0])
+    # Needle frame -> tool frame: wire tangent -> x (across the jaw width), plane normal -> z.
+    x, z = tangent, np.array([0.0, 0.0, 1.0])
+    R = np.stack([x, np.cross(z, x), z])  # R @ tangent = tool x, R @ normal = tool z
+    yaw_z = spec.jaw_length * scale
+    grip_t = np.array([0.0, 0.0, yaw_z + 0.0015 * scale - 0.7 * spec.jaw_length * scale])
+    v = (part.vertices - grip_n) @ R.T + grip_t
+    # The jaws' own articulation: yaw about x at the yaw axis, then the wrist's pitch about y.
+    pitch_z = (spec.jaw_length + spec.wrist_m) * scale
+    v = rotate(v, 0, math.radians(tool_meta["wrist_yaw_deg"]), np.array([0.0, 0.0, yaw_z]))
+    v = rotate(v, 1, math.radians(tool_meta["wrist_pitch_deg"]), np.array([0.0, 0.0, pitch_z]))
+    meta = dict(part.meta, held_by_tool_index=float(tool_meta["tool_index"]))
+    return make_part(part.name, v, part.faces, part.uv, part.albedo, part.roughness, part.metallic, meta=meta)
+
+
 def _articulation(rng: np.random.Generator, spec: ToolSpec, opts: GenOptions) -> tuple[float, float, float]:
     jaw = float(rng.uniform(0, spec.max_jaw_deg)) if opts.jaw_deg is None else min(opts.jaw_deg, spec.max_jaw_deg)
     return jaw, opts.wrist_pitch_deg, opts.wrist_yaw_deg

@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import stereo_rig
 from ..assets import DEFAULT_ALBEDO, GENERATORS, OBJECT_KINDS, TOOL_KINDS, GenOptions, Part, load_mesh
+from ..assets.instruments import TOOLS, hold_in_jaws
 from ..assets.textures import blood_stains
 from ..errors import RecipeError
 from ..recipe import UNITS_M, AssetConfig, CameraConfig, EffectsConfig, LightConfig, Recipe
@@ -25,6 +26,9 @@ MAX_POSE_TRIES = 50
 MAX_TOOL_TRIES = 20
 TARGET_RADIUS_M = 0.08  # look-at points lie within this of the scene centre (x and y)
 SCOPE_LENGTH_M = 0.12  # scope shaft checked for tissue behind the lens
+
+
+NEEDLE_DRIVER_INDEX = float(list(TOOLS).index("large_needle_driver"))
 
 
 def sample_resolution(recipe: Recipe, index: int) -> tuple[int, int, float]:
@@ -316,6 +320,7 @@ def draw_sample(recipe: Recipe, index: int) -> Sample:
     floor: Instance | None = None
     tools: list[tuple[Instance, dict]] = []
     in_view: list[tuple[Instance, dict]] = []
+    held: list[tuple[Instance, dict]] = []
     placed: list[Instance] = []
     for c, a in enumerate(recipe.scene.assets):
         for k in range(round(a.count.sample(rng))):
@@ -331,6 +336,9 @@ def draw_sample(recipe: Recipe, index: int) -> Sample:
             rec = {"class": a.class_name, "id": inst.instance_id, **rec}
             if a.placement == "near_target":
                 (tools if a.kind in TOOL_KINDS else in_view).append((inst, rec))
+                continue
+            if a.placement == "in_jaws":
+                held.append((inst, rec))
                 continue
             if parts[0].role in ("floor", "ceiling"):
                 floor = inst if parts[0].role == "floor" and floor is None else floor
@@ -407,6 +415,21 @@ def draw_sample(recipe: Recipe, index: int) -> Sample:
         instances.append(inst_t)
         inst_params.append(rec_t)
 
+    # Needles held by an instrument: in the jaws of a needle driver (else of any instrument);
+    # with no instrument in the scene they lie on the tissue like other near-target objects.
+    drivers = sorted((t for t, _ in tools), key=lambda t: t.parts[0].meta["tool_index"] != NEEDLE_DRIVER_INDEX)
+    for k, (inst_h, rec_h) in enumerate(held):
+        if not drivers:
+            in_view.append((inst_h, rec_h))
+            continue
+        tool = drivers[k % len(drivers)]
+        tool_scale = next(r["scale"] for t, r in tools if t is tool)
+        inst_h.parts = [hold_in_jaws(p, tool.parts[0].meta, tool_scale) for p in inst_h.parts]
+        inst_h.object2world = tool.object2world.copy()
+        rec_h["held_by"] = tool.instance_id
+        rec_h["position_m"] = inst_h.object2world[:3, 3].tolist()
+        instances.append(inst_h)
+        inst_params.append(rec_h)
     # Other near-target objects (needles, thread, pegs) lie on the tissue seen in the image.
     for inst_o, rec_o in in_view:
         gh_, gw_ = depth.shape
