@@ -415,6 +415,13 @@ class Rasterizer:
             GL.glUniform4f(self.loc(f"light_shape[{i}]"), float(lt.cos_outer), float(lt.cos_inner),
                            float(lt.focus), 1.0 if lt.kind == "distant" else 0.0)
 
+    @staticmethod
+    def _near_first(items: list[dict[str, Any]], world2cam: np.ndarray) -> list[dict[str, Any]]:
+        """``items`` by the camera depth of their centres, nearest first (so the pre-pass's
+        depth test rejects most hidden fragments early; both passes draw in this order)."""
+        z = [float(world2cam[2, :3] @ it["centre"] + world2cam[2, 3]) for it in items]
+        return [items[k] for k in np.argsort(z, kind="stable")]
+
     def _depth_prepass(self, items: list[dict[str, Any]], P: np.ndarray, world2cam: np.ndarray) -> None:
         """Fill the depth buffer only, so the shading pass (depth test LEQUAL, no depth writes)
         shades each pixel once: scenes have ~1.6 fragments per covered pixel."""
@@ -436,14 +443,11 @@ class Rasterizer:
             GL.glDrawElements(GL.GL_TRIANGLES, it["count"], GL.GL_UNSIGNED_INT, None)
         GL.glUseProgram(self.program)
 
-    def _draw_items(self, items: list[dict[str, Any]], world2cam: np.ndarray) -> None:
+    def _draw_items(self, items: list[dict[str, Any]]) -> None:
         from OpenGL import GL
 
         GL.glBindVertexArray(self._vao)
-        # Nearest first, so the depth test rejects hidden fragments before they are shaded.
-        z = [float(world2cam[2, :3] @ it["centre"] + world2cam[2, 3]) for it in items]
-        for k in np.argsort(z, kind="stable"):
-            it = items[k]
+        for it in items:
             m: DrawMesh = it["mesh"]
             mat = m.material
             GL.glUniformMatrix4fv(self.loc("M"), 1, GL.GL_TRUE, it["M"])
@@ -495,11 +499,12 @@ class Rasterizer:
         GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
         GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
         GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
+        items = self._near_first(items, world2cam)
         self._depth_prepass(items, P, world2cam)
         GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
         GL.glDepthFunc(GL.GL_LEQUAL)
         GL.glDepthMask(GL.GL_FALSE)
-        self._draw_items(items, world2cam)
+        self._draw_items(items)
         GL.glDepthFunc(GL.GL_LESS)
         GL.glDepthMask(GL.GL_TRUE)
         depth = self._read(GL.GL_COLOR_ATTACHMENT1, width, height, GL.GL_RED, GL.GL_FLOAT, np.float32, 1)
@@ -512,7 +517,7 @@ class Rasterizer:
             GL.glDrawBuffers(1, [GL.GL_COLOR_ATTACHMENT0])
             GL.glClearBufferfv(GL.GL_COLOR, 0, bg)
             GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
-            self._draw_items(items, world2cam)
+            self._draw_items(items)
             GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, ms)
             GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fbo)
             GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0)

@@ -198,11 +198,16 @@ def _color_temperature_rgb(light) -> np.ndarray:
     return color
 
 
+def _radiance(light) -> np.ndarray:
+    """RGB ``intensity * 2^exposure * colour`` (colour times its colour temperature's tint)."""
+    intensity = float(light.GetIntensityAttr().Get() or 0.0) * 2.0 ** float(light.GetExposureAttr().Get() or 0.0)
+    return intensity * _color_temperature_rgb(light)
+
+
 def _read_light(prim, light, M: np.ndarray) -> DrawLight:
     from pxr import UsdLux
 
-    intensity = float(light.GetIntensityAttr().Get() or 0.0) * 2.0 ** float(light.GetExposureAttr().Get() or 0.0)
-    radiance = intensity * _color_temperature_rgb(light)
+    radiance = _radiance(light)
     direction = -M[:3, 2] / max(np.linalg.norm(M[:3, 2]), 1e-30)  # UsdLux lights emit along -z
     if prim.IsA(UsdLux.DistantLight):
         return DrawLight("distant", radiance, direction=direction)
@@ -270,9 +275,7 @@ def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> Draw
             light = UsdLux.LightAPI(prim)
             M = scale @ _np(xcache.GetLocalToWorldTransform(prim)).T
             if prim.IsA(UsdLux.DomeLight):
-                intensity = float(light.GetIntensityAttr().Get() or 0.0) * 2.0 ** float(
-                    light.GetExposureAttr().Get() or 0.0)
-                scene.ambient = scene.ambient + intensity * _color_temperature_rgb(light)
+                scene.ambient = scene.ambient + _radiance(light)
             else:
                 scene.lights.append(_read_light(prim, light, M))
     scene.ambient = np.clip(scene.ambient, 0, None)
