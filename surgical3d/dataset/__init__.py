@@ -9,6 +9,7 @@ validate, info, card, preview) goes through this package, so a schema change tou
 - :mod:`.manifest` — ``surgical3d.json``, built the same way for every source
 - :mod:`.card` — ``README.md`` dataset card and ``preview.png`` contact sheet
 - :mod:`.validate`, :mod:`.info` — checking and summarising a dataset
+- :mod:`.lerobot` — the LeRobotDataset v3.0 format (demonstrations): writer, reader, validator
 """
 
 from .card import card_text, colorize_depth, colorize_instances, contact_sheet, is_finalized, write_card, write_preview
@@ -53,6 +54,13 @@ from .layout import (
     shard_name,
     split_of,
     temp_path,
+)
+from .lerobot import (
+    LeRobotReader,
+    finalize_lerobot,
+    is_lerobot_dataset,
+    validate_lerobot,
+    write_episode,
 )
 from .manifest import (
     build_manifest,
@@ -110,6 +118,7 @@ __all__ = [
     "Encoding",
     "EyeData",
     "ImageHeader",
+    "LeRobotReader",
     "atomic_write",
     "build_manifest",
     "build_row",
@@ -130,10 +139,12 @@ __all__ = [
     "decode_u16",
     "encode_rgb",
     "encode_u16",
+    "finalize_lerobot",
     "image_cell",
     "image_header",
     "inside",
     "is_finalized",
+    "is_lerobot_dataset",
     "load_manifest",
     "manifest_text",
     "max_depth_m",
@@ -152,7 +163,9 @@ __all__ = [
     "split_of",
     "temp_path",
     "validate_dataset",
+    "validate_lerobot",
     "write_card",
+    "write_episode",
     "write_manifest",
     "write_preview",
     "write_shard",
