@@ -162,15 +162,15 @@ def _user_errors() -> Iterator[None]:
 class _Progress:
     """A tqdm bar created on the first report, once the library knows the total."""
 
-    def __init__(self, desc: str):
-        self.desc = desc
+    def __init__(self, desc: str, unit: str = "pair"):
+        self.desc, self.unit = desc, unit
         self.bar: Any = None
 
     def __call__(self, n: int, total: int) -> None:
         if self.bar is None:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, desc=self.desc, unit="pair", disable=_STATE["quiet"], file=sys.stderr)
+            self.bar = tqdm(total=total, desc=self.desc, unit=self.unit, disable=_STATE["quiet"], file=sys.stderr)
         self.bar.update(n)
 
     def close(self) -> None:
@@ -464,15 +464,156 @@ def compose(
 
 
 @app.command()
+def demos(
+    recipe: Annotated[Path, typer.Option("--recipe", "-r", help=RECIPE_HELP + " It needs a [demo] section.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset directory (LeRobot v3.0 layout).")],
+    episodes: Annotated[int | None, typer.Option(help="Episodes to record (default: demo.episodes).")] = None,
+    workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Recipe override key=value (repeatable).")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Delete this directory's dataset first.")] = False,
+    debug: Debug = False,
+    quiet: Quiet = False,
+) -> None:
+    """Record scripted expert demonstrations as a LeRobot v3.0 dataset (resumes per episode)."""
+    _set_flags(debug, quiet)
+    from .demos import generate_demos
+    from .synth import load_recipe
+
+    with _user_errors():
+        rec = load_recipe(recipe, list(set_ or []))
+        bar = _Progress("demos", unit="episode")
+        total = episodes if episodes is not None else (rec.demo.episodes if rec.demo else 0)
+
+        def on_episode(_rec: dict[str, Any]) -> None:
+            bar(1, total)
+
+        try:
+            m = generate_demos(rec, out, episodes=episodes, workers=workers, overwrite=overwrite, on_episode=on_episode)
+        finally:
+            bar.close()
+    typer.echo(
+        f"{out}: {m['total_episodes']} episodes, {m['total_frames']} frames; expert success "
+        f"{m['successes']}/{m['total_episodes']}",
+        err=True,
+    )
+
+
+def _parse_episodes(value: str) -> tuple[int, int]:
+    """``A:B`` (episodes A … B-1) or ``N`` (0 … N-1) → (start, count)."""
+    try:
+        if ":" in value:
+            a, b = (int(x) for x in value.split(":"))
+        else:
+            a, b = 0, int(value)
+    except ValueError:
+        raise OptionError("--episodes", value, "expected A:B (episodes A..B-1) or N") from None
+    if b <= a:
+        raise OptionError("--episodes", value, "needs B > A")
+    return a, b - a
+
+
+def _parse_offset(value: str | None) -> tuple[float | None, float | None]:
+    """``5mm,5deg`` → (5.0, 5.0); either part may be left out."""
+    if value is None:
+        return None, None
+    mm = deg = 0.0
+    for part in value.split(","):
+        part = part.strip()
+        try:
+            if part.endswith("mm"):
+                mm = float(part[:-2])
+            elif part.endswith("deg"):
+                deg = float(part[:-3])
+            else:
+                raise ValueError
+        except ValueError:
+            raise OptionError("--kinematic-offset", value, "expected e.g. 5mm,5deg") from None
+    return mm, deg
+
+
+@app.command("eval-policy")
+def eval_policy(
+    policy: Annotated[str, typer.Argument(help="A train-policy run folder, expert, or replay:DATASET.")],
+    recipe: Annotated[Path, typer.Option("--recipe", "-r", help=RECIPE_HELP + " It needs a [demo] section.")],
+    episodes: Annotated[str, typer.Option(help="Episodes A:B (A..B-1, the draws demos makes) or N (0..N-1).")] = "10",
+    seed: Annotated[int | None, typer.Option(help="First episode index (with --episodes N: S..S+N-1).")] = None,
+    region: Annotated[str | None, typer.Option(help="Only episodes drawn in this region (inner | outer).")] = None,
+    ensemble_coeff: Annotated[float | None, typer.Option(help="m of w_i = exp(-m i) (default: the policy's).")] = None,
+    ensemble_order: Annotated[
+        str | None, typer.Option(help="oldest (ACT) | newest (the paper's literal reading).")
+    ] = None,
+    n_action_steps: Annotated[
+        int | None, typer.Option(help="No ensembling: execute this many actions per chunk.")
+    ] = None,
+    kinematic_offset: Annotated[str | None, typer.Option(help="Constant pose error, e.g. 5mm,5deg.")] = None,
+    max_steps: Annotated[int | None, typer.Option(help="Override demo.max_steps.")] = None,
+    render: Annotated[bool, typer.Option(help="Render images (--no-render: expert and replay only).")] = True,
+    strips: Annotated[bool, typer.Option(help="A PNG strip of frames per failed episode beside --out.")] = True,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Result JSON.")] = None,
+    set_: Annotated[list[str] | None, typer.Option("--set", help="Recipe override key=value (repeatable).")] = None,
+    debug: Debug = False,
+    quiet: Quiet = False,
+) -> None:
+    """Closed-loop rollouts of a policy on held-out episodes; prints `success k/N`, then per
+    region and subtask."""
+    _set_flags(debug, quiet)
+    from .policy.evaluate import eval_policy as run_eval
+    from .policy.evaluate import summary_text
+    from .synth import load_recipe
+
+    with _user_errors():
+        rec = load_recipe(recipe, list(set_ or []))
+        start, count = _parse_episodes(episodes)
+        if seed is not None:
+            if ":" in episodes:
+                raise OptionError("--seed", seed, "give either --seed S with --episodes N, or --episodes A:B")
+            start = seed
+        mm, deg = _parse_offset(kinematic_offset)
+        bar = _Progress("eval", unit="episode")
+
+        def on_episode(_rec: dict[str, Any]) -> None:
+            bar(1, count)
+
+        try:
+            res = run_eval(
+                policy,
+                rec,
+                start,
+                count,
+                region=region,
+                ensemble_coeff=ensemble_coeff,
+                ensemble_order=ensemble_order,
+                n_action_steps=n_action_steps,
+                kinematic_offset_mm=mm,
+                kinematic_offset_deg=deg,
+                out=out,
+                strips=strips,
+                render=render,
+                max_steps=max_steps,
+                device=device,
+                progress=on_episode,
+            )
+        finally:
+            bar.close()
+    typer.echo(summary_text(res))
+
+
+@app.command()
 def validate(
     root: Annotated[Path, typer.Argument(help="Dataset directory.")],
     rows_per_shard: Annotated[int, typer.Option(help="Rows per shard whose geometry is checked.")] = 2,
 ) -> None:
     """Check schema, manifest counts and checksums, and geometry; exit 1 on any defect."""
-    from .dataset import validate_dataset
+    from .dataset import is_lerobot_dataset, validate_dataset
 
     with _user_errors():
-        defects = validate_dataset(root, rows_per_shard=rows_per_shard)
+        if is_lerobot_dataset(root):
+            from .demos import validate_demos
+
+            defects: list[Any] = validate_demos(root)
+        else:
+            defects = list(validate_dataset(root, rows_per_shard=rows_per_shard))
     for d in defects:
         typer.echo(str(d))
     if defects:
@@ -487,13 +628,18 @@ def preview(
     output: Annotated[Path, typer.Option("-o", "--output", help="PNG to write.")] = Path("grid.png"),
     n: Annotated[int, typer.Option(help="Pairs to show.")] = 8,
 ) -> None:
-    """Contact sheet: left RGB | right RGB | depth | instances, one pair per line."""
-    from .dataset import write_preview
+    """Contact sheet: left RGB | right RGB | depth | instances, one pair per line; for a
+    demonstration dataset a strip of frames per episode (PNG) or the first episode (.gif)."""
+    from .dataset import is_lerobot_dataset, write_preview
 
     with _user_errors():
         if n < 1:
             raise OptionError("--n", n, "must be >= 1")
-        if write_preview(root, output, n) is None:
+        if is_lerobot_dataset(root):
+            from .demos import write_demo_preview
+
+            write_demo_preview(root, output, n_episodes=n)
+        elif write_preview(root, output, n) is None:
             raise DatasetError(root, "no shards to preview")
         typer.echo(str(output))
 
@@ -501,10 +647,15 @@ def preview(
 @app.command()
 def info(root: Annotated[Path, typer.Argument(help="Dataset directory.")]) -> None:
     """Counts, sizes and statistics of every randomised numeric parameter."""
-    from .dataset import dataset_info
+    from .dataset import dataset_info, is_lerobot_dataset
 
     with _user_errors():
-        typer.echo(dataset_info(root))
+        if is_lerobot_dataset(root):
+            from .demos import demos_info
+
+            typer.echo(demos_info(root))
+        else:
+            typer.echo(dataset_info(root))
 
 
 @app.command()

@@ -27,7 +27,9 @@ LAYERS = {
     "train": 5,
     "evaluate": 5,
     "groundtruth": 5,
-    "cli": 6,
+    "demos": 5,
+    "policy": 6,
+    "cli": 7,
     "__init__": 0,
 }
 

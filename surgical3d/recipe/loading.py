@@ -177,6 +177,8 @@ def loads_recipe(text: str, path: str | Path = "<string>", overrides: list[str] 
         recipe = _build(Recipe, data, "")
         recipe.render.validate()
         recipe.scene.validate()
+        if recipe.demo is not None:
+            recipe.demo.validate()
     except RecipeError as err:
         raise err.with_path(path) from None
     return dataclasses.replace(recipe, text=text, path=str(path), overrides=tuple(overrides or ()))

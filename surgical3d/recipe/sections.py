@@ -351,11 +351,82 @@ class EffectsConfig:
 
 
 @dataclass(frozen=True)
+class DemoConfig:
+    """``[demo]``: scripted demonstrations (``surgical3d demos``). The scene, rig, light,
+    assets and effects of each episode are drawn as for a sample; this section adds the task,
+    its timing, where the task object lies, the trocars and the expert's speeds. The task's
+    name is checked against the registry by the demonstration stage
+    (:func:`surgical3d.demos.check_demo_recipe`)."""
+
+    task: str = "peg_pickup"  # peg_pickup | suture_grasp_loop | retract_and_cut
+    episodes: int = 50  # episodes a run writes unless --episodes says otherwise
+    fps: int = 10  # control and recording rate (frames per second)
+    max_steps: int = 200  # an episode that has not succeeded by then ends as a failure
+    # Regions of the task object, in the left image: radius about the principal point as a
+    # fraction of half the image height (the paper's Test1 inner region, Test2 outer ring).
+    regions: dict[str, float] = field(default_factory=lambda: {"inner": 2.0, "outer": 1.0})  # draw weights
+    inner_radius: float = 0.35  # inner region: radius <= this
+    outer_radius: float = 0.75  # outer region: inner_radius < radius <= this
+    rcm_distance_m: Dist = Dist("uniform", (0.07, 0.11))  # tip to trocar along the shaft at the start
+    speed_m_s: Dist = Dist("uniform", (0.008, 0.014))  # expert's tip speed
+    angular_speed_deg_s: Dist = Dist("uniform", (30.0, 50.0))  # expert's wrist speed
+    jaw_speed_deg_s: Dist = Dist("uniform", (80.0, 120.0))
+    approach_height_m: Dist = Dist("uniform", (0.008, 0.014))  # above the grasp point before descending
+    grasp_tolerance_m: float = 0.0015  # the grasp point must lie this close to the jaws' grip point
+    lift_m: Dist = Dist("uniform", (0.02, 0.03))  # how far the expert lifts (peg_pickup)
+    success_lift_m: float = 0.010  # peg_pickup succeeds held this far above its rest height ...
+    hold_s: float = 3.0  # ... for this long
+    retract_m: float = 0.015  # retract_and_cut: fundus displacement towards image left
+    execution_noise_m: float = 0.0  # std of a per-step tip offset added to the expert's command
+    kinematic_offset_mm: float = 0.0  # measured tool poses carry a constant error of this size ...
+    kinematic_offset_deg: float = 0.0  # ... and angle (the paper's robustness test; 0: none)
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise RecipeError("demo.episodes", self.episodes, "must be >= 1")
+        if not 1 <= self.fps <= 120:
+            raise RecipeError("demo.fps", self.fps, "must be in [1, 120]")
+        if self.max_steps < 2:
+            raise RecipeError("demo.max_steps", self.max_steps, "must be >= 2")
+        known = ("inner", "outer")
+        for name, w in self.regions.items():
+            if name not in known:
+                raise RecipeError(f"demo.regions.{name}", w, f"unknown region (known: {list(known)})")
+            if not w >= 0:
+                raise RecipeError(f"demo.regions.{name}", w, "must be >= 0")
+        if not self.regions or sum(self.regions.values()) <= 0:
+            raise RecipeError("demo.regions", self.regions, "needs a region with weight > 0")
+        if not 0 < self.inner_radius < self.outer_radius <= 1.2:
+            raise RecipeError(
+                "demo.inner_radius", [self.inner_radius, self.outer_radius], "needs 0 < inner < outer <= 1.2"
+            )
+        check_range("demo.rcm_distance_m", self.rcm_distance_m, 0.02, 0.25, "must lie in [0.02, 0.25]")
+        check_range("demo.speed_m_s", self.speed_m_s, 1e-4, 0.1, "must lie in [0.0001, 0.1]")
+        check_range("demo.angular_speed_deg_s", self.angular_speed_deg_s, 1.0, 360.0, "must lie in [1, 360]")
+        check_range("demo.jaw_speed_deg_s", self.jaw_speed_deg_s, 1.0, 720.0, "must lie in [1, 720]")
+        check_range("demo.approach_height_m", self.approach_height_m, 0.0, 0.05, "must lie in [0, 0.05]")
+        check_range("demo.lift_m", self.lift_m, 0.0, 0.1, "must lie in [0, 0.1]")
+        for name, lo, hi in (
+            ("grasp_tolerance_m", 1e-5, 0.01),
+            ("success_lift_m", 0.0, 0.1),
+            ("hold_s", 0.0, 60.0),
+            ("retract_m", 0.0, 0.1),
+            ("execution_noise_m", 0.0, 0.005),
+            ("kinematic_offset_mm", 0.0, 50.0),
+            ("kinematic_offset_deg", 0.0, 30.0),
+        ):
+            v = getattr(self, name)
+            if not lo <= v <= hi:
+                raise RecipeError(f"demo.{name}", v, f"must lie in [{lo:g}, {hi:g}]")
+
+
+@dataclass(frozen=True)
 class Recipe:
     """A whole recipe. ``text`` is the TOML it came from (stored in the manifest)."""
 
     render: RenderConfig = field(default_factory=RenderConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
+    demo: DemoConfig | None = None  # [demo]: only recipes for ``surgical3d demos`` have one
     text: str = ""
     overrides: tuple[str, ...] = ()  # --set key=value items applied on top of ``text``
     path: str = ""
@@ -385,7 +456,8 @@ def canonical_repr(recipe: Recipe) -> str:
             return {
                 f.name: conv(getattr(obj, f.name))
                 for f in dataclasses.fields(obj)
-                if not isinstance(obj, Recipe) or f.name not in ("text", "path", "overrides")
+                if not isinstance(obj, Recipe)
+                or (f.name not in ("text", "path", "overrides") and not (f.name == "demo" and obj.demo is None))
             }
         if isinstance(obj, dict):
             return {k: conv(v) for k, v in sorted(obj.items())}

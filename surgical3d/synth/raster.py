@@ -412,6 +412,7 @@ class Rasterizer:
         self._loc: dict[str, int] = {}
         self._depth_loc = {n: GL.glGetUniformLocation(self.depth_program, n) for n in ("M", "P", "V")}
         self._fbo: dict[tuple, tuple[int, list[int]]] = {}
+        self._layers: dict[int, list[int]] = {}  # base_layer framebuffers -> their renderbuffers
         self.renderer_string = GL.glGetString(GL.GL_RENDERER).decode(errors="replace")
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
         GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
@@ -662,7 +663,7 @@ class Rasterizer:
             GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, it["bufs"][3])
             GL.glDrawElements(GL.GL_TRIANGLES, it["count"], GL.GL_UNSIGNED_INT, None)
 
-    def draw(
+    def _pass(
         self,
         scene: DrawScene,
         items: list[dict[str, Any]],
@@ -672,12 +673,12 @@ class Rasterizer:
         height: int,
         znear: float,
         zfar: float,
-        antialias: bool = False,
-        exposure: tuple[float, float, float] = (1.0, 1.0, 1.0),
-    ):
-        """Render one view: (rgb (H, W, 3) uint8, depth (H, W) float32 metres with 0 = none,
-        ids (H, W) uint16). ``world2cam`` is OpenCV (x right, y down, z forward); ``exposure``
-        multiplies the linear colour per channel before the sRGB encoding (never depth or ids)."""
+        exposure: tuple[float, float, float],
+        fbo: int,
+        base: int | None = None,
+    ) -> np.ndarray:
+        """The single-sampled pass into ``fbo``: cleared (or ``base`` copied in), the depth
+        pre-pass, then shading with LEQUAL; returns the projection."""
         from OpenGL import GL
 
         P = projection_from_K(K, width, height, znear, zfar)
@@ -690,14 +691,26 @@ class Rasterizer:
         GL.glDisable(GL.GL_CULL_FACE)
         GL.glDisable(GL.GL_BLEND)
         bg = np.array([*scene.background, 1.0], np.float32)
-        fbo = self.framebuffer(width, height, 0)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
         GL.glDisable(GL.GL_MULTISAMPLE)
-        GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
-        GL.glClearBufferfv(GL.GL_COLOR, 0, bg)
-        GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
-        GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
-        GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
+        if base is None:
+            GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
+            GL.glClearBufferfv(GL.GL_COLOR, 0, bg)
+            GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
+            GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
+            GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
+        else:
+            # Copy the base layer's three colour targets and its depth buffer, exactly (NEAREST).
+            GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, base)
+            GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fbo)
+            for i in range(3):
+                GL.glReadBuffer(GL.GL_COLOR_ATTACHMENT0 + i)
+                bufs = [GL.GL_NONE] * 3
+                bufs[i] = GL.GL_COLOR_ATTACHMENT0 + i
+                GL.glDrawBuffers(3, bufs)
+                GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_COLOR_BUFFER_BIT, GL.GL_NEAREST)
+            GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_DEPTH_BUFFER_BIT, GL.GL_NEAREST)
+            GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
         GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
         items = self._near_first(items, world2cam)
         self._depth_prepass(items, P, world2cam)
@@ -707,9 +720,78 @@ class Rasterizer:
         self._draw_items(items)
         GL.glDepthFunc(GL.GL_LESS)
         GL.glDepthMask(GL.GL_TRUE)
+        return P
+
+    def base_layer(
+        self,
+        scene: DrawScene,
+        items: list[dict[str, Any]],
+        K: np.ndarray,
+        world2cam: np.ndarray,
+        width: int,
+        height: int,
+        znear: float,
+        zfar: float,
+        exposure: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    ) -> int:
+        """``items`` shaded once into a framebuffer of their own (colour, depth, ids, depth
+        buffer) for :meth:`draw` ``base=``; free it with :meth:`delete_layer`."""
+        from OpenGL import GL
+
+        fbo = GL.glGenFramebuffers(1)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
+        rbs = []
+        for i, fmt in enumerate([GL.GL_RGBA8, GL.GL_R32F, GL.GL_R16UI, GL.GL_DEPTH_COMPONENT32F]):
+            rb = GL.glGenRenderbuffers(1)
+            GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, rb)
+            GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, fmt, width, height)
+            att = GL.GL_DEPTH_ATTACHMENT if i == 3 else GL.GL_COLOR_ATTACHMENT0 + i
+            GL.glFramebufferRenderbuffer(GL.GL_FRAMEBUFFER, att, GL.GL_RENDERBUFFER, rb)
+            rbs.append(rb)
+        self._layers[int(fbo)] = rbs
+        self._pass(scene, items, K, world2cam, width, height, znear, zfar, exposure, int(fbo))
+        return int(fbo)
+
+    def delete_layer(self, fbo: int) -> None:
+        """Free a :meth:`base_layer`."""
+        from OpenGL import GL
+
+        rbs = self._layers.pop(fbo, None)
+        if rbs is not None:
+            GL.glDeleteFramebuffers(1, [fbo])
+            GL.glDeleteRenderbuffers(len(rbs), rbs)
+
+    def draw(
+        self,
+        scene: DrawScene,
+        items: list[dict[str, Any]],
+        K: np.ndarray,
+        world2cam: np.ndarray,
+        width: int,
+        height: int,
+        znear: float,
+        zfar: float,
+        antialias: bool = False,
+        exposure: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        base: int | None = None,
+    ):
+        """Render one view: (rgb (H, W, 3) uint8, depth (H, W) float32 metres with 0 = none,
+        ids (H, W) uint16). ``world2cam`` is OpenCV (x right, y down, z forward); ``exposure``
+        multiplies the linear colour per channel before the sRGB encoding (never depth or ids).
+        ``base``: a layer from :meth:`base_layer` (the same camera and exposure) that ``items``
+        are drawn over instead of a cleared frame: a static scene shaded once for many frames
+        in which only ``items`` move (no antialiasing then)."""
+        if base is not None and antialias:
+            raise ValueError("a base layer has no multisampled colour: antialias must be off")
+        from OpenGL import GL
+
+        fbo = self.framebuffer(width, height, 0)
+        self._pass(scene, items, K, world2cam, width, height, znear, zfar, exposure, fbo, base)
         depth = self._read(GL.GL_COLOR_ATTACHMENT1, width, height, GL.GL_RED, GL.GL_FLOAT, np.float32, 1)
         ids = self._read(GL.GL_COLOR_ATTACHMENT2, width, height, GL.GL_RED_INTEGER, GL.GL_UNSIGNED_SHORT, np.uint16, 1)
         if antialias:
+            bg = np.array([*scene.background, 1.0], np.float32)
+            items = self._near_first(items, world2cam)
             ms = self.framebuffer(width, height, 4)
             GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, ms)
             GL.glEnable(GL.GL_MULTISAMPLE)

@@ -171,12 +171,28 @@ class StageRenderer:
         cams = stage_cameras(stage)
         return self.render_scene(stage_to_scene(stage, textures), cams)
 
-    def render_scene(self, scene: DrawScene, cams: dict[str, dict[str, Any]]) -> dict[str, EyeRender]:
-        """Render ``scene`` from each camera: ``cams[eye]`` holds K, cam2world (OpenCV), width,
-        height, znear, zfar."""
+    def upload(self, scene: DrawScene) -> list[dict[str, Any]]:
+        """Upload ``scene``'s meshes once, for many :meth:`render_scene` calls (``static=``) in
+        which only other meshes move; free them with :meth:`release`."""
         if self._r is None:
             raise RendererError("this StageRenderer was closed")
-        items = self._r.upload(scene)
+        return self._r.upload(scene)
+
+    def release(self, items: list[dict[str, Any]]) -> None:
+        """Free what :meth:`upload` returned."""
+        if self._r is not None:
+            self._r.release(items)
+
+    def render_scene(
+        self, scene: DrawScene, cams: dict[str, dict[str, Any]], static: list[dict[str, Any]] | None = None
+    ) -> dict[str, EyeRender]:
+        """Render ``scene`` from each camera: ``cams[eye]`` holds K, cam2world (OpenCV), width,
+        height, znear, zfar. ``static``: meshes uploaded before (:meth:`upload`) drawn with
+        ``scene.meshes``, which alone are uploaded (and freed) by this call."""
+        if self._r is None:
+            raise RendererError("this StageRenderer was closed")
+        moving = self._r.upload(scene)
+        items = [*(static or []), *moving]
         try:
             gain = self._exposure_gain(scene, items, cams)
             out = {}
@@ -198,7 +214,79 @@ class StageRenderer:
                 out[eye] = EyeRender(rgb, depth, ids, cam["K"], c2w, gain)
             return out
         finally:
+            self._r.release(moving)
+
+    def exposure_gain(self, scene: DrawScene, cams: dict[str, dict[str, Any]], static: list | None = None) -> float:
+        """The camera head's gain for ``scene`` (plus pre-uploaded ``static`` meshes), as
+        :meth:`render_scene` meters it."""
+        if self._r is None:
+            raise RendererError("this StageRenderer was closed")
+        moving = self._r.upload(scene)
+        try:
+            return self._exposure_gain(scene, [*(static or []), *moving], cams)
+        finally:
+            self._r.release(moving)
+
+    def base_layers(
+        self, scene: DrawScene, static: list[dict[str, Any]], cams: dict[str, dict[str, Any]], gain: float
+    ) -> dict[str, int]:
+        """Per eye, the pre-uploaded ``static`` meshes shaded once at exposure ``gain`` (a
+        static camera: see :meth:`render_over`); free them with :meth:`release_layers`."""
+        if self._r is None:
+            raise RendererError("this StageRenderer was closed")
+        out = {}
+        for eye, cam in cams.items():
+            wb = cam.get("white_balance", (1.0, 1.0, 1.0))
+            out[eye] = self._r.base_layer(
+                scene,
+                static,
+                cam["K"],
+                np.linalg.inv(np.asarray(cam["cam2world"], np.float64)),
+                cam["width"],
+                cam["height"],
+                cam["znear"],
+                cam["zfar"],
+                exposure=(gain * wb[0], gain * wb[1], gain * wb[2]),
+            )
+        return out
+
+    def render_over(
+        self, layers: dict[str, int], scene: DrawScene, cams: dict[str, dict[str, Any]], gain: float
+    ) -> dict[str, EyeRender]:
+        """Draw ``scene``'s meshes over each eye's base layer (:meth:`base_layers`, the same
+        cameras and gain): the pixels equal a full render of both, for a fraction of its cost
+        when the static part dominates. No antialiasing."""
+        if self._r is None:
+            raise RendererError("this StageRenderer was closed")
+        items = self._r.upload(scene)
+        try:
+            out = {}
+            for eye, cam in cams.items():
+                c2w = np.asarray(cam["cam2world"], np.float64)
+                wb = cam.get("white_balance", (1.0, 1.0, 1.0))
+                rgb, depth, ids = self._r.draw(
+                    scene,
+                    items,
+                    cam["K"],
+                    np.linalg.inv(c2w),
+                    cam["width"],
+                    cam["height"],
+                    cam["znear"],
+                    cam["zfar"],
+                    False,
+                    exposure=(gain * wb[0], gain * wb[1], gain * wb[2]),
+                    base=layers[eye],
+                )
+                out[eye] = EyeRender(rgb, depth, ids, cam["K"], c2w, gain)
+            return out
+        finally:
             self._r.release(items)
+
+    def release_layers(self, layers: dict[str, int]) -> None:
+        """Free what :meth:`base_layers` made."""
+        if self._r is not None:
+            for fbo in layers.values():
+                self._r.delete_layer(fbo)
 
     def _exposure_gain(self, scene: DrawScene, items: list, cams: dict[str, dict[str, Any]]) -> float:
         """The camera head's gain, the same for both eyes (one head drives both sensors): 1
