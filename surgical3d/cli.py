@@ -498,6 +498,38 @@ def demos(
     )
 
 
+def _policy_train_options() -> type:
+    from .policy.train import PolicyTrainConfig
+
+    return PolicyTrainConfig
+
+
+@app.command("train-policy")
+@bind_options(_policy_train_options(), flags={"out": ("--out", "-o")})
+def train_policy(
+    options: OptionsFile = None,
+    set_: SetOptions = None,
+    debug: Debug = False,
+    quiet: Quiet = False,
+    values: dict[str, Any] | None = None,
+) -> None:
+    """Train a policy (SST or the ACT baseline) on a demonstration dataset by behaviour cloning
+    (resumes). Every field of PolicyTrainConfig is a flag, or a key of the ``--options`` TOML file."""
+    _set_flags(debug, quiet)
+    from .policy.train import PolicyTrainConfig
+    from .policy.train import train_policy as run_train
+
+    with _user_errors():
+        cfg = load_config(PolicyTrainConfig, options, list(set_ or []), values)
+        cfg.validate()
+        bar = _Progress("train-policy", unit="step")
+        try:
+            res = run_train(cfg, progress=bar)
+        finally:
+            bar.close()
+    typer.echo(f"{cfg.out}: {res['step']} steps; loss {res['loss']:.4g}", err=True)
+
+
 def _parse_episodes(value: str) -> tuple[int, int]:
     """``A:B`` (episodes A … B-1) or ``N`` (0 … N-1) → (start, count)."""
     try:

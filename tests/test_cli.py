@@ -150,3 +150,20 @@ def test_the_command_line_starts_without_importing_torch_or_usd():
     code = "import sys, surgical3d.cli; print(sorted(m for m in ('torch', 'pxr') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_policy_commands_are_thin_and_speak_one_line_errors(tmp_path):
+    """``eval-policy expert`` prints ``success k/N`` first; bad flags of ``train-policy`` and
+    ``eval-policy`` are one line and exit 2."""
+    res = cli("eval-policy", "expert", "--recipe", "demo_peg_pickup", "--episodes", "2", "--no-render", "-q")
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.splitlines()[0] == "success 2/2"
+    res = cli("train-policy", "--data", str(tmp_path), "--out", str(tmp_path / "run"), "--policy", "diffusion")
+    assert res.returncode == 2
+    assert res.stderr.strip() == "error: --policy = 'diffusion': unknown policy (known: sst, act)"
+    res = cli("eval-policy", "expert", "--recipe", "demo_peg_pickup", "--episodes", "3:1", "--no-render")
+    assert res.returncode == 2
+    assert res.stderr.strip() == "error: --episodes = '3:1': needs B > A"
+    res = cli("eval-policy", "expert", "--recipe", "demo_peg_pickup", "--kinematic-offset", "5cm", "--no-render")
+    assert res.returncode == 2
+    assert res.stderr.strip() == "error: --kinematic-offset = '5cm': expected e.g. 5mm,5deg"

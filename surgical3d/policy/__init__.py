@@ -3,7 +3,8 @@ baseline, trained on :mod:`surgical3d.demos` datasets (issue 17).
 
 Names are imported on first use (torch is heavy): ``PolicyConfig``, ``policy_preset``,
 ``SSTPolicy``, ``ACTConfig``, ``ACTPolicy``, ``act_preset``, ``TemporalEnsembler``,
-``ActionQueue``, ``save_policy``, ``load_policy``, ``build_policy``.
+``ActionQueue``, ``save_policy``, ``load_policy``, ``build_policy``, ``DemoFrames``,
+``TokenCache``, ``PolicyTrainConfig``, ``train_policy``, ``eval_policy``.
 """
 
 from __future__ import annotations
@@ -30,6 +31,12 @@ _NAMES = {
     "build_policy": ".checkpoint",
     "save_policy": ".checkpoint",
     "load_policy": ".checkpoint",
+    "DemoFrames": ".data",
+    "TokenCache": ".data",
+    "PolicyTrainConfig": ".train",
+    "train_policy": ".train",
+    "eval_policy": ".evaluate",
+    "summary_text": ".evaluate",
 }
 
 __all__ = sorted(_NAMES)
