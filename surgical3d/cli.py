@@ -471,6 +471,9 @@ def demos(
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = 1,
     set_: Annotated[list[str] | None, typer.Option("--set", help="Recipe override key=value (repeatable).")] = None,
     overwrite: Annotated[bool, typer.Option(help="Delete this directory's dataset first.")] = False,
+    also_shards: Annotated[
+        bool, typer.Option(help="Also write every frame (exact depth, poses) as schema-v1 shards under DIR/shards.")
+    ] = False,
     debug: Debug = False,
     quiet: Quiet = False,
 ) -> None:
@@ -488,7 +491,15 @@ def demos(
             bar(1, total)
 
         try:
-            m = generate_demos(rec, out, episodes=episodes, workers=workers, overwrite=overwrite, on_episode=on_episode)
+            m = generate_demos(
+                rec,
+                out,
+                episodes=episodes,
+                workers=workers,
+                overwrite=overwrite,
+                on_episode=on_episode,
+                also_shards=also_shards,
+            )
         finally:
             bar.close()
     typer.echo(

@@ -20,17 +20,31 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow.parquet as pq
 
+from ..dataset import (
+    Encoding,
+    EyeData,
+    build_manifest,
+    build_row,
+    shard_name,
+    write_card,
+    write_manifest,
+    write_preview,
+    write_shard,
+)
 from ..dataset.layout import LOCK_FILE, DirLock, atomic_write, sha256_file
 from ..dataset.lerobot import finalize_lerobot, is_lerobot_dataset, staging_name, write_episode
 from ..errors import OptionError, RecipeError
 from ..recipe import Recipe
+from ..synth.records import instance_table
 from . import actions as act
 from .tasks import get_task
 
 log = logging.getLogger(__name__)
 
 STAGING_DIR = ".episodes"
+SHARDS_DIR = "shards"  # --also-shards: the frames as a schema-v1 shard dataset
 MANIFEST = "surgical3d.json"
 CARD = "README.md"
 PREVIEW = "preview.png"
@@ -118,6 +132,7 @@ class DemoSpec:
     out: str
     backend: str = "auto"
     single_thread_gl: bool = False
+    also_shards: bool = False
 
 
 _WORKER: dict[str, Any] = {}
@@ -145,10 +160,24 @@ def render_episode_task(spec: DemoSpec, index: int) -> dict[str, Any]:
     recipe, renderer = _worker(spec)
     assert recipe.demo is not None
     task = get_task(recipe.demo.task)
-    result = run_episode(recipe, index, renderer=lambda ep: EpisodeRenderer(renderer, ep.sample, ep.world))
+    rows: list[dict[str, Any]] = []
+    samples: list[Any] = []  # the episode's sample, known once run_episode makes the renderer
+
+    def make_renderer(ep):
+        samples.append(ep.sample)
+        return EpisodeRenderer(renderer, ep.sample, ep.world)
+
+    def keep_row(t: int, eyes: dict[str, Any], rgb: tuple[np.ndarray, np.ndarray]) -> None:
+        rows.append(frame_row(recipe, samples[0], index, t, eyes, rgb))
+
+    result = run_episode(recipe, index, renderer=make_renderer, on_render=keep_row if spec.also_shards else None)
     record = episode_params(result)
     staging = Path(spec.out) / STAGING_DIR
     staging.mkdir(parents=True, exist_ok=True)
+    if spec.also_shards:
+        # The rendered frames with their exact depth and ids, as schema-v1 rows (the last
+        # rendered frame has no action but is a valid pair; all are kept).
+        write_shard(rows, staging / f"{staging_name(index)}.shard.parquet")
     frames = episode_frames(result, task.n_arms)
     write_episode(staging, index, frames, demo_features(recipe, task.n_arms), task.description, recipe.demo.fps)
     record["recipe_sha256"] = recipe.sha256
@@ -156,10 +185,76 @@ def render_episode_task(spec: DemoSpec, index: int) -> dict[str, Any]:
     return record
 
 
-def _staged(staging: Path, index: int, sha: str) -> dict[str, Any] | None:
+def frame_row(recipe: Recipe, sample, index: int, t: int, eyes: dict[str, Any], rgb) -> dict[str, Any]:
+    """Frame ``t`` of episode ``index`` as a schema-v1 synthetic row (RGB with the effects,
+    exact depth, ids, K and poses of both eyes)."""
+    r = recipe.render
+    views = [
+        EyeData(rgb=img, K=e.K, cam2world=e.cam2world, depth_m=e.depth_m, instances=e.instances)
+        for img, e in zip(rgb, (eyes["left"], eyes["right"]), strict=True)
+    ]
+    return build_row(
+        sample_id=f"{sample.sample_id}-e{index:06d}-f{t:04d}",
+        source="synthetic",
+        scene_id=f"{sample.scene_id}-e{index:06d}",
+        frame_index=t,
+        left=views[0],
+        right=views[1],
+        baseline_m=float(np.linalg.norm(eyes["right"].cam2world[:3, 3] - eyes["left"].cam2world[:3, 3])),
+        params={**sample.params, "episode": index, "frame": t},
+        seed=r.seed,
+        recipe_sha256=recipe.sha256,
+        encoding=Encoding(r.image_format, r.jpeg_quality, r.png_compression, r.depth_scale),
+    )
+
+
+def finalize_shards(recipe: Recipe, out: Path, staging: Path, n: int) -> dict[str, Any]:
+    """The staged per-episode shards as a shard dataset at ``out/shards`` (split ``train``):
+    data, manifest, card and preview, readable by ``StereoPairs`` and ``surgical3d validate``."""
+    shards = out / SHARDS_DIR
+    (shards / "data").mkdir(parents=True, exist_ok=True)
+    entries = []
+    for i in range(n):
+        src = staging / f"{staging_name(i)}.shard.parquet"
+        name = shard_name("train", i, n)
+        os.replace(src, shards / "data" / name)
+        p = shards / "data" / name
+        rows = pq.ParquetFile(p).metadata.num_rows
+        entries.append(
+            {
+                "file": f"data/{name}",
+                "split": "train",
+                "rows": rows,
+                "bytes": p.stat().st_size,
+                "sha256": sha256_file(p),
+                "first_index": i,  # episode indexes: one shard per episode
+                "last_index": i,
+            }
+        )
+    manifest = build_manifest(
+        source="synthetic",
+        recipe_sha256=recipe.sha256,
+        recipe=recipe.display_text,
+        entries=entries,
+        width=recipe.render.width,
+        height=recipe.render.height,
+        depth_scale=recipe.render.depth_scale,
+        instances=instance_table(recipe),
+        recipe_overrides=list(recipe.overrides),
+        extra={"demonstrations": "../surgical3d.json"},
+    )
+    write_preview(shards)
+    write_card(shards, manifest)
+    write_manifest(shards, manifest)
+    return manifest
+
+
+def _staged(staging: Path, index: int, sha: str, also_shards: bool = False) -> dict[str, Any] | None:
     """The record of an episode staged by an earlier run of the same recipe, else None."""
     meta, data = staging / f"{staging_name(index)}.json", staging / staging_name(index)
     if not (meta.is_file() and data.is_file()):
+        return None
+    if also_shards and not (staging / f"{staging_name(index)}.shard.parquet").is_file():
         return None
     try:
         rec = json.loads(meta.read_text())
@@ -175,11 +270,14 @@ def generate_demos(
     workers: int = 1,
     overwrite: bool = False,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
+    also_shards: bool = False,
 ) -> dict[str, Any]:
     """Render ``episodes`` (default the recipe's ``demo.episodes``) episodes of ``recipe`` into
     the LeRobot v3.0 dataset at ``out``; returns the manifest. ``on_episode(record)`` is called
     as each episode is staged (progress). A finished dataset of another recipe needs
-    ``overwrite``; an unfinished one of the same recipe resumes."""
+    ``overwrite``; an unfinished one of the same recipe resumes. ``also_shards`` also writes
+    every frame, with its exact depth and poses, as schema-v1 rows under ``out/shards`` (a
+    shard dataset for geometry finetuning)."""
     check_demo_recipe(recipe)
     assert recipe.demo is not None
     n = episodes if episodes is not None else recipe.demo.episodes
@@ -195,13 +293,13 @@ def generate_demos(
         if manifest_path.exists() or is_lerobot_dataset(out):
             old = _read_json(manifest_path)
             same = old.get("recipe_sha256") == recipe.sha256 and old.get("total_episodes") == n
-            if same and not overwrite:
+            if same and not overwrite and (not also_shards or (out / SHARDS_DIR / "surgical3d.json").is_file()):
                 return old
             if not overwrite:
                 raise OptionError(
                     "--out", str(out), "holds a finished demonstration dataset of another recipe or size (--overwrite)"
                 )
-            for name in ("data", "meta", STAGING_DIR):
+            for name in ("data", "meta", STAGING_DIR, SHARDS_DIR):
                 shutil.rmtree(out / name, ignore_errors=True)
             for name in (MANIFEST, CARD, PREVIEW):
                 (out / name).unlink(missing_ok=True)
@@ -209,13 +307,13 @@ def generate_demos(
         staging.mkdir(exist_ok=True)
         records: dict[int, dict[str, Any]] = {}
         for i in range(n):
-            rec = _staged(staging, i, recipe.sha256)
+            rec = _staged(staging, i, recipe.sha256, also_shards)
             if rec is not None:
                 records[i] = rec
         todo = [i for i in range(n) if i not in records]
         if records:
             log.info("resuming: %d of %d episodes already staged", len(records), n)
-        spec = DemoSpec(recipe, str(out), recipe.render.backend)
+        spec = DemoSpec(recipe, str(out), recipe.render.backend, also_shards=also_shards)
 
         def done(rec: dict[str, Any]) -> None:
             records[int(rec["index"])] = rec
@@ -227,7 +325,7 @@ def generate_demos(
                 for i in todo:
                     done(render_episode_task(spec, i))
             else:
-                spec = DemoSpec(recipe, spec.out, spec.backend, single_thread_gl=True)
+                spec = DemoSpec(recipe, spec.out, spec.backend, single_thread_gl=True, also_shards=also_shards)
                 with mp.get_context("spawn").Pool(min(workers, len(todo))) as pool:
                     jobs = [pool.apply_async(render_episode_task, (spec, i)) for i in todo]
                     for j in jobs:
@@ -245,6 +343,8 @@ def generate_demos(
             staging,
             extra_info={"surgical3d_task": task.name},
         )
+        if also_shards:
+            finalize_shards(recipe, out, staging, n)
         eps = [records[i] for i in range(n)]
         manifest = build_demo_manifest(recipe, out, info, eps)
         atomic_write(manifest_path, json.dumps(manifest, indent=1, sort_keys=True))

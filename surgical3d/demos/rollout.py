@@ -93,10 +93,12 @@ def run_episode(
     actor: Callable[[Episode], Actor] | None = None,
     max_steps: int | None = None,
     stop_on_success: bool = True,
+    on_render: Callable[[int, dict[str, Any], tuple[np.ndarray, np.ndarray]], None] | None = None,
 ) -> EpisodeResult:
     """Run episode ``index`` of ``recipe``: ``actor(episode)`` makes the step function (default:
     the task's scripted expert); ``renderer(episode)`` the per-step renderer (None: no images).
-    Ends at success (when ``stop_on_success``) or after ``max_steps`` (default the recipe's)."""
+    Ends at success (when ``stop_on_success``) or after ``max_steps`` (default the recipe's).
+    ``on_render(t, eyes, rgb)`` sees each frame's renders (exact depth and ids) and final RGB."""
     assert recipe.demo is not None
     demo = recipe.demo
     task = get_task(demo.task)
@@ -135,7 +137,10 @@ def run_episode(
         for t in range(limit):
             rgb = None
             if rend is not None:
-                rgb = rend.rgb(rend.render(), t)
+                eyes = rend.render()
+                rgb = rend.rgb(eyes, t)
+                if on_render is not None:
+                    on_render(t, eyes, rgb)
                 traj.left.append(rgb[0])
                 traj.right.append(rgb[1])
             world.step(step_fn(world, ee_c, jaw, rgb))

@@ -176,3 +176,15 @@ def test_demos_cli_validate_info_preview(tmp_path):
         "quickstart.toml: demo = None: the recipe has no [demo] section (see recipes/demo_*.toml)"
     )
     assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_also_shards_writes_every_frame_as_a_valid_shard_dataset(short_recipe, tmp_path):
+    from surgical3d.data import StereoPairs
+    from surgical3d.dataset import validate_dataset
+
+    out = tmp_path / "d"
+    m = generate_demos(short_recipe, out, episodes=1, also_shards=True)
+    assert validate_dataset(out / "shards") == []  # schema, checksums and the stereo geometry of the rows
+    pairs = StereoPairs(out / "shards")
+    assert len(pairs) == m["total_frames"] == 15
+    assert validate_demos(out) == []
