@@ -17,6 +17,13 @@ The expert row is the ceiling. This is a pipeline check on a 2-core CPU, not a r
 of the paper's tables: tiny models, few demonstrations, a short budget.
 
     python benchmarks/policy.py --train-episodes 8 --steps 400 --eval-episodes 8
+
+``--overfit`` instead trains tiny SST (MSFC, random-init geometry) on ``--train-episodes``
+episodes for ``--steps`` steps, prints the normalised action MSE over all their frames, and
+evaluates it closed loop on those same episodes (A8: memorising a few demonstrations must give
+their successes back):
+
+    python benchmarks/policy.py --overfit --train-episodes 4 --steps 1000
 """
 
 from __future__ import annotations
@@ -55,6 +62,7 @@ def main() -> None:
     ap.add_argument("--offset", default="5mm,5deg")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--work", default="", help="keep the data and runs here (default: a temporary folder)")
+    ap.add_argument("--overfit", action="store_true", help="A8: train and evaluate on the same episodes")
     args = ap.parse_args()
 
     import torch
@@ -81,6 +89,9 @@ def main() -> None:
         f"demonstrations: {m['total_episodes']} episodes, {m['total_frames']} frames, {time.perf_counter() - t:.0f} s"
     )
 
+    if args.overfit:
+        overfit(args, recipe, demos, work)
+        return
     geometry = args.geometry_init
     if not geometry:
         t = time.perf_counter()
@@ -167,6 +178,52 @@ def main() -> None:
         print("|---|---|---|---|")
         print(row("expert (ceiling)", ex))
         print(row("msfc", off))
+
+
+def overfit(args, recipe, demos: Path, work: Path) -> None:
+    import torch
+
+    from surgical3d.policy.checkpoint import load_policy
+    from surgical3d.policy.data import DemoFrames
+    from surgical3d.policy.evaluate import eval_policy
+    from surgical3d.policy.train import PolicyTrainConfig, train_policy
+
+    run = work / "run-overfit"
+    cfg = PolicyTrainConfig(
+        data=str(demos),
+        out=str(run),
+        preset="tiny",
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        num_threads=1,
+        save_every=args.steps,
+        reset=True,
+    )
+    t = time.perf_counter()
+    fin = train_policy(cfg)
+    t_train = time.perf_counter() - t
+    loaded = load_policy(run)
+    frames = DemoFrames(demos, loaded.chunk_size, loaded.image_size)
+    policy, se, n = loaded.policy, 0.0, 0
+    with torch.no_grad():
+        for start in range(0, len(frames), 64):
+            idx = list(range(start, min(start + 64, len(frames))))
+            batch = frames.batch(idx)
+            pred = policy.predict_chunk(batch)
+            norm = policy.normalizer
+            err = (norm.normalize("action", pred) - norm.normalize("action", batch["action"])) ** 2
+            keep = ~batch["action_is_pad"]
+            se += float(err[keep].sum())
+            n += int(keep.sum()) * err.shape[-1]
+    print(f"overfit: {args.train_episodes} episodes, {len(frames)} frames, {args.steps} steps, batch {args.batch_size}")
+    print(
+        f"  training {t_train:.1f} s, final loss {fin['loss']:.4f}, normalised action MSE over all frames {se / n:.5f}"
+    )
+    res = eval_policy(str(run), recipe, 0, args.train_episodes, strips=False)
+    print(
+        f"  closed loop on the training episodes: {res['success']}/{res['episodes']}, latency {res['latency_ms']:.1f} ms/step"
+    )
 
 
 if __name__ == "__main__":

@@ -510,7 +510,7 @@ def demos(
 
 
 def _policy_train_options() -> type:
-    from .policy.train import PolicyTrainConfig
+    from .policy.train_config import PolicyTrainConfig
 
     return PolicyTrainConfig
 
@@ -527,8 +527,8 @@ def train_policy(
     """Train a policy (SST or the ACT baseline) on a demonstration dataset by behaviour cloning
     (resumes). Every field of PolicyTrainConfig is a flag, or a key of the ``--options`` TOML file."""
     _set_flags(debug, quiet)
-    from .policy.train import PolicyTrainConfig
     from .policy.train import train_policy as run_train
+    from .policy.train_config import PolicyTrainConfig
 
     with _user_errors():
         cfg = load_config(PolicyTrainConfig, options, list(set_ or []), values)

@@ -33,7 +33,7 @@ _NAMES = {
     "load_policy": ".checkpoint",
     "DemoFrames": ".data",
     "TokenCache": ".data",
-    "PolicyTrainConfig": ".train",
+    "PolicyTrainConfig": ".train_config",
     "train_policy": ".train",
     "eval_policy": ".evaluate",
     "summary_text": ".evaluate",

@@ -17,10 +17,10 @@ from torch import nn
 
 from ..dataset.layout import atomic_write
 from ..errors import CheckpointError
+from .train_config import POLICY_KINDS
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
-POLICY_KINDS = ("sst", "act")
 
 
 @dataclass

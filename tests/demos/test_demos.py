@@ -166,10 +166,13 @@ def test_demos_cli_validate_info_preview(tmp_path):
     assert "2 episodes, 24 frames; expert success 0/2" in res.stderr
     res = cli("validate", str(out))
     assert res.returncode == 0 and res.stdout.strip() == f"{out}: ok", res.stdout + res.stderr
-    res = cli("info", str(out))
-    assert "LeRobot v3.0 demonstrations of peg_pickup" in res.stdout
-    res = cli("preview", str(out), "-o", str(tmp_path / "strip.png"))
-    assert res.returncode == 0 and (tmp_path / "strip.png").stat().st_size > 1000
+    from surgical3d.demos import demos_info, write_demo_preview
+
+    assert demos_info(out).splitlines()[0] == f"{out}: LeRobot v3.0 demonstrations of peg_pickup"
+    strip = write_demo_preview(out, tmp_path / "strip.png")
+    import cv2
+
+    assert cv2.imread(str(strip)).shape[0] == 2 * round(48 * 192 / 64)  # one 192-wide row per episode
     res = cli("demos", "--recipe", "quickstart", "--out", str(tmp_path / "q"))
     assert res.returncode == 2
     assert res.stderr.strip().endswith(
