@@ -150,7 +150,7 @@ def draw_episode(recipe: Recipe, index: int, task) -> Episode:
     if recipe.demo is None:
         raise RecipeError("demo", None, "the recipe has no [demo] section", recipe.path or None)
     demo = recipe.demo
-    sample = draw_sample(recipe, index)
+    sample = draw_sample(recipe, index, look_at=demo.look_at)
     rng = episode_rng(recipe, index)
     region = draw_region(demo, rng)
     speeds = draw_speeds(demo, rng)

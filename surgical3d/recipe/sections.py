@@ -359,6 +359,7 @@ class DemoConfig:
     (:func:`surgical3d.demos.check_demo_recipe`)."""
 
     task: str = "peg_pickup"  # peg_pickup | suture_grasp_loop | retract_and_cut
+    look_at: str = ""  # the camera looks at this tissue asset (its name) only; "": any tissue, as render
     episodes: int = 50  # episodes a run writes unless --episodes says otherwise
     fps: int = 10  # control and recording rate (frames per second)
     max_steps: int = 200  # an episode that has not succeeded by then ends as a failure

@@ -331,13 +331,15 @@ def _place_tool(
     return None
 
 
-def draw_sample(recipe: Recipe, index: int) -> Sample:
+def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
     """Draw sample ``index`` of ``recipe``: rig, artefacts, assets, pose, instruments, light.
 
     The lens and the scope shaft never start inside tissue; a pose whose instruments cannot be
     placed, or whose view (a 64-column z-buffer, no rendering) shows less tissue than
     ``min_tissue_fraction`` or more instrument than ``max_instrument_fraction``, is redrawn
-    from the same generator; each reason is logged and counted in ``params``.
+    from the same generator; each reason is logged and counted in ``params``. ``look_at``
+    (a demonstration recipe's ``demo.look_at``) restricts the camera's look-at point to the
+    tissue asset of that name; "" (``surgical3d render``) draws it on any tissue.
     """
     r, cam = recipe.render, recipe.scene.camera
     rng = sample_rng(r.seed, index)
@@ -384,6 +386,11 @@ def draw_sample(recipe: Recipe, index: int) -> Sample:
         raise RecipeError("scene.assets", [], "the scene needs at least one tissue asset to look at")
     tissue_tris = coverage.world_triangles(tissue)
     targets = [i for i in tissue if i.parts[0].role != "ceiling"] or tissue
+    if look_at:  # the camera looks at this asset only (a task's organ); "": any tissue
+        targets = [i for i in targets if i.class_name == look_at]
+        if not targets:
+            names = sorted({i.class_name for i in tissue})
+            raise RecipeError("demo.look_at", look_at, f"no tissue asset of that name in the scene (it has {names})")
     scope = math.radians(rig["scope_angle_deg"])
 
     # Camera pose: look at a point on an upward-facing tissue surface, then check the view.

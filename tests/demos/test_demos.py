@@ -191,3 +191,18 @@ def test_also_shards_writes_every_frame_as_a_valid_shard_dataset(short_recipe, t
     pairs = StereoPairs(out / "shards")
     assert len(pairs) == m["total_frames"] == 15
     assert validate_demos(out) == []
+
+
+def test_look_at_puts_the_cameras_target_on_the_named_organ():
+    from surgical3d.synth import coverage
+    from surgical3d.synth.sampling import draw_sample
+
+    recipe = load_recipe("demo_retract_and_cut", SMALL)
+    assert recipe.demo.look_at == "gallbladder"
+    for index in (0, 1):
+        sample = draw_sample(recipe, index, look_at="gallbladder")
+        target = np.array(sample.params["camera"]["target_m"])
+        gb = next(i for i in sample.instances if i.class_name == "gallbladder")
+        assert np.linalg.norm(coverage.world_vertices(gb) - target, axis=1).min() < 1e-9
+    with pytest.raises(RecipeError, match=r"demo.look_at = 'spleen': no tissue asset of that name in the scene"):
+        draw_sample(recipe, 0, look_at="spleen")
