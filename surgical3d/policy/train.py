@@ -20,12 +20,10 @@ dropped and redone. RUN is locked (``DirLock``) while a run writes it.
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import logging
 import math
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -38,6 +36,7 @@ from torch import nn
 
 from ..dataset.layout import LOCK_FILE, DirLock, atomic_write, remove_stale_temporaries
 from ..errors import CheckpointError, DatasetError, OptionError
+from ..train.run_files import MetricsLog, remove_run_files, trim_metrics
 from .checkpoint import CONFIG_FILE, WEIGHTS_FILE, build_policy, save_policy
 from .config import PolicyConfigError, policy_preset
 from .data import ACTION, STATE, DemoFrames, TokenCache, estimated_cache_bytes, fingerprint, gib
@@ -251,47 +250,6 @@ def _write_state(path: Path, state: dict[str, Any]) -> None:
     atomic_write(path, buf.getvalue())
 
 
-def _trim_metrics(path: Path, header: list[str], step: int) -> None:
-    """Keep the header and the complete rows of steps <= ``step`` (the checkpoint's)."""
-    try:
-        lines = path.read_bytes().decode().split("\r\n")[:-1] if step > 0 else []  # the last is unterminated
-    except (FileNotFoundError, UnicodeDecodeError):
-        lines = []
-    head = ",".join(header)
-    keep = [head]
-    for line in lines[1:] if lines and lines[0] == head else []:
-        first = line.split(",", 1)[0]
-        if first.isdigit() and int(first) <= step:
-            keep.append(line)
-    atomic_write(path, "".join(f"{line}\r\n" for line in keep))
-
-
-class _MetricsLog:
-    """RUN/metrics.csv, one complete row per write (flushed, so a killed run loses no row)."""
-
-    def __init__(self, path: Path, fields: list[str]):
-        self.fields = fields
-        self.file = open(path, "a", newline="")  # closed by close()
-
-    def append(self, row: dict[str, Any]) -> None:
-        buf = io.StringIO()
-        csv.DictWriter(buf, fieldnames=self.fields).writerow(row)
-        self.file.write(buf.getvalue())
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
-
-
-def _start_over(out: Path) -> None:
-    for name in RUN_FILES:
-        p = out / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        else:
-            p.unlink(missing_ok=True)
-
-
 # --------------------------------------------------------------------------------------------
 # The run
 
@@ -452,14 +410,14 @@ def train_policy(
     out.mkdir(parents=True, exist_ok=True)
     with DirLock(out / LOCK_FILE, timeout_s=0) as lock:
         if cfg.reset:
-            _start_over(out)
+            remove_run_files(out, RUN_FILES)
         remove_stale_temporaries(out)
         if run.step:
             log.info("resuming %s at step %d", out, run.step)
         atomic_write(out / RUN_OPTIONS, json.dumps(cfg.stored(), indent=2))
-        _trim_metrics(out / METRICS, fields, run.step)
+        trim_metrics(out / METRICS, fields, run.step)
         cache = _token_cache(run, out, autocast)
-        metrics = _MetricsLog(out / METRICS, fields)
+        metrics = MetricsLog(out / METRICS, fields)
         try:
             result = _train(run, cache, autocast, metrics, lock, out, progress, stop_at)
         finally:
@@ -471,7 +429,7 @@ def _train(
     run: _Run,
     cache: TokenCache | None,
     autocast: dict[str, Any],
-    metrics: _MetricsLog,
+    metrics: MetricsLog,
     lock: DirLock,
     out: Path,
     progress: Callable[[int, int], None] | None,

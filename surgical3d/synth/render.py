@@ -194,27 +194,41 @@ class StageRenderer:
         moving = self._r.upload(scene)
         items = [*(static or []), *moving]
         try:
-            gain = self._exposure_gain(scene, items, cams)
-            out = {}
-            for eye, cam in cams.items():
-                c2w = np.asarray(cam["cam2world"], np.float64)
-                wb = cam.get("white_balance", (1.0, 1.0, 1.0))
-                rgb, depth, ids = self._r.draw(
-                    scene,
-                    items,
-                    cam["K"],
-                    np.linalg.inv(c2w),
-                    cam["width"],
-                    cam["height"],
-                    cam["znear"],
-                    cam["zfar"],
-                    self.antialias,
-                    exposure=(gain * wb[0], gain * wb[1], gain * wb[2]),
-                )
-                out[eye] = EyeRender(rgb, depth, ids, cam["K"], c2w, gain)
-            return out
+            return self._draw_eyes(scene, items, cams, self._exposure_gain(scene, items, cams), self.antialias)
         finally:
             self._r.release(moving)
+
+    def _draw_eyes(
+        self,
+        scene: DrawScene,
+        items: list[dict[str, Any]],
+        cams: dict[str, dict[str, Any]],
+        gain: float,
+        antialias: bool,
+        layers: dict[str, int] | None = None,
+    ) -> dict[str, EyeRender]:
+        """Draw ``items`` from each camera at exposure ``gain`` (times the camera's white
+        balance), over each eye's base layer when ``layers`` is given."""
+        assert self._r is not None
+        out = {}
+        for eye, cam in cams.items():
+            c2w = np.asarray(cam["cam2world"], np.float64)
+            wb = cam.get("white_balance", (1.0, 1.0, 1.0))
+            rgb, depth, ids = self._r.draw(
+                scene,
+                items,
+                cam["K"],
+                np.linalg.inv(c2w),
+                cam["width"],
+                cam["height"],
+                cam["znear"],
+                cam["zfar"],
+                antialias,
+                exposure=(gain * wb[0], gain * wb[1], gain * wb[2]),
+                base=None if layers is None else layers[eye],
+            )
+            out[eye] = EyeRender(rgb, depth, ids, cam["K"], c2w, gain)
+        return out
 
     def exposure_gain(self, scene: DrawScene, cams: dict[str, dict[str, Any]], static: list | None = None) -> float:
         """The camera head's gain for ``scene`` (plus pre-uploaded ``static`` meshes), as
@@ -260,25 +274,7 @@ class StageRenderer:
             raise RendererError("this StageRenderer was closed")
         items = self._r.upload(scene)
         try:
-            out = {}
-            for eye, cam in cams.items():
-                c2w = np.asarray(cam["cam2world"], np.float64)
-                wb = cam.get("white_balance", (1.0, 1.0, 1.0))
-                rgb, depth, ids = self._r.draw(
-                    scene,
-                    items,
-                    cam["K"],
-                    np.linalg.inv(c2w),
-                    cam["width"],
-                    cam["height"],
-                    cam["znear"],
-                    cam["zfar"],
-                    False,
-                    exposure=(gain * wb[0], gain * wb[1], gain * wb[2]),
-                    base=layers[eye],
-                )
-                out[eye] = EyeRender(rgb, depth, ids, cam["K"], c2w, gain)
-            return out
+            return self._draw_eyes(scene, items, cams, gain, False, layers)
         finally:
             self._r.release(items)
 

@@ -15,13 +15,10 @@ are dropped, so an interrupted run ends with the same files as one that was not.
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import logging
 import math
 import random
-import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +33,7 @@ from ..model import GeometryTransformer, build, load_checkpoint, save_checkpoint
 from ..model.checkpoint import canonicalize_state_dict
 from .config import FinetuneConfig
 from .losses import ConfLoss, Regr3D, l21
+from .run_files import MetricsLog, remove_run_files, trim_metrics
 
 log = logging.getLogger(__name__)
 
@@ -283,48 +281,6 @@ def _device(cfg: FinetuneConfig) -> torch.device:
     return torch.device(cfg.device)
 
 
-def _trim_metrics(path: Path, step: int) -> None:
-    """Keep the header and the complete rows of steps <= ``step`` (the checkpoint's): rows of
-    steps a killed run did past its last checkpoint are redone, so they must go."""
-    header = ",".join(METRIC_FIELDS)
-    try:
-        # Bytes, not read_text: its newline translation would hide the csv module's \r\n.
-        lines = path.read_bytes().decode().split("\r\n")[:-1] if step > 0 else []  # the last is unterminated
-    except (FileNotFoundError, UnicodeDecodeError):
-        lines = []
-    keep = [header]
-    for line in lines[1:] if lines and lines[0] == header else []:
-        head = line.split(",", 1)[0]
-        if head.isdigit() and int(head) <= step:
-            keep.append(line)
-    atomic_write(path, "".join(f"{line}\r\n" for line in keep))
-
-
-class _MetricsLog:
-    """RUN/metrics.csv, one complete row per write (flushed, so a killed run loses no row)."""
-
-    def __init__(self, path: Path):
-        self.file = open(path, "a", newline="")  # closed by close()
-
-    def append(self, row: dict[str, Any]) -> None:
-        buf = io.StringIO()
-        csv.DictWriter(buf, fieldnames=METRIC_FIELDS).writerow(row)
-        self.file.write(buf.getvalue())
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
-
-
-def _start_over(out: Path) -> None:
-    for name in RUN_FILES:
-        p = out / name
-        if p.is_dir() and not p.is_symlink():
-            shutil.rmtree(p)
-        else:
-            p.unlink(missing_ok=True)
-
-
 def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | None = None) -> dict[str, Any]:
     """Train per ``cfg``; resumes from RUN/checkpoint-last.pth when it exists (DatasetError if
     RUN holds a run of other options, unless ``cfg.reset``, which starts over). Returns the
@@ -365,7 +321,7 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     out.mkdir(parents=True, exist_ok=True)
     with DirLock(out / LOCK_FILE, timeout_s=0) as lock:
         if cfg.reset:
-            _start_over(out)
+            remove_run_files(out, RUN_FILES)
         # Half-written files of a killed run: checkpoint temporaries, atomic_write's.
         for tmp in out.glob(f"{CHECKPOINT}.*.tmp"):
             tmp.unlink(missing_ok=True)
@@ -375,8 +331,8 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
         if step:
             log.info("resuming %s at step %d", out, step)
         atomic_write(out / RUN_CONFIG, json.dumps(cfg.stored(), indent=2))
-        _trim_metrics(out / METRICS, step)
-        metrics = _MetricsLog(out / METRICS)
+        trim_metrics(out / METRICS, METRIC_FIELDS, step)
+        metrics = MetricsLog(out / METRICS, METRIC_FIELDS)
         try:
             result = _train(
                 cfg,
@@ -427,7 +383,7 @@ def _train(
     held_set,
     device: torch.device,
     autocast: dict[str, Any],
-    metrics: _MetricsLog,
+    metrics: MetricsLog,
     lock: DirLock,
     step: int,
     show_progress: bool,

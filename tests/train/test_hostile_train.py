@@ -189,7 +189,7 @@ def hold():
     print("HOLD", flush=True)
     time.sleep(600)
 
-real_save, real_append, real_torch_save = trainer.save_checkpoint, trainer._MetricsLog.append, torch.save
+real_save, real_append, real_torch_save = trainer.save_checkpoint, trainer.MetricsLog.append, torch.save
 
 def half_torch_save(obj, f, *args, **kwargs):  # the temporary gets half its bytes, then the kill
     buf = io.BytesIO()
@@ -220,7 +220,7 @@ def append(self, row):
     if here and stage == "after-metrics":
         hold()
 
-trainer.save_checkpoint, trainer._MetricsLog.append = save, append
+trainer.save_checkpoint, trainer.MetricsLog.append = save, append
 trainer.finetune(cfg, show_progress=False)
 """
 
