@@ -24,6 +24,11 @@ evaluates it closed loop on those same episodes (A8: memorising a few demonstrat
 their successes back):
 
     python benchmarks/policy.py --overfit --train-episodes 4 --steps 1000
+
+``--overfit --ensembling`` adds A11 on those episodes: the same policy executed with temporal
+ensembling m in {0, 0.01, 0.1} in both orders (m = 0 weighs every prediction alike, so the order
+does not matter there) and with no ensembling (the whole chunk executed open loop, n_action_steps
+= k): success and action jerk (RMS of the second difference of the executed tool translation).
 """
 
 from __future__ import annotations
@@ -63,6 +68,11 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--work", default="", help="keep the data and runs here (default: a temporary folder)")
     ap.add_argument("--overfit", action="store_true", help="A8: train and evaluate on the same episodes")
+    ap.add_argument(
+        "--ensembling",
+        action="store_true",
+        help="with --overfit, A11: also evaluate m in {0, 0.01, 0.1} x both orders and no ensembling",
+    )
     args = ap.parse_args()
 
     import torch
@@ -224,6 +234,27 @@ def overfit(args, recipe, demos: Path, work: Path) -> None:
     print(
         f"  closed loop on the training episodes: {res['success']}/{res['episodes']}, latency {res['latency_ms']:.1f} ms/step"
     )
+    if args.ensembling:
+        ensembling_table(run, recipe, args.train_episodes, loaded.chunk_size)
+
+
+def ensembling_table(run: Path, recipe, episodes: int, chunk: int) -> None:
+    """A11: one trained policy, executed with each ensembling setting on the same episodes."""
+    from surgical3d.policy.evaluate import eval_policy
+
+    settings: list[tuple[str, dict]] = [("m = 0 (uniform)", {"ensemble_coeff": 0.0})]
+    for m in (0.01, 0.1):
+        for order in ("oldest_first", "newest_first"):
+            settings.append((f"m = {m}, {order}", {"ensemble_coeff": m, "ensemble_order": order}))
+    settings.append((f"no ensembling (queue of k = {chunk})", {"n_action_steps": chunk}))
+    print()
+    print(f"A11 ensembling, episodes 0..{episodes - 1} (the training episodes)")
+    print("| execution                          | success            | jerk RMS (mm) | steps (mean) |")
+    print("|---|---|---|---|")
+    for name, kw in settings:
+        res = eval_policy(str(run), recipe, 0, episodes, strips=False, **kw)
+        steps = sum(r["steps"] for r in res["results"]) / len(res["results"])
+        print(f"| {name:34s} | {fmt(res):18s} | {res['jerk_rms_mm']:13.4f} | {steps:12.1f} |", flush=True)
 
 
 if __name__ == "__main__":

@@ -43,13 +43,21 @@ def render_sample(renderer_factory, tmp_path):
     return run
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session", autouse=True)
 def one_torch_thread():
     """Tiny tensors gain nothing from intra-op threads, and on a busy 2-core machine the
-    OpenMP spin-waits made the model tests several times slower; restore the setting after."""
+    OpenMP spin-waits made the model and policy tests 10-30x slower (a tiny SST step: 2.0 s with
+    two threads, 0.06 s with one, on the loaded development box); so every test runs with one
+    intra-op thread, and so do the subprocesses it starts (OMP_NUM_THREADS)."""
     import torch
 
     previous = torch.get_num_threads()
+    previous_env = os.environ.get("OMP_NUM_THREADS")
     torch.set_num_threads(1)
+    os.environ["OMP_NUM_THREADS"] = "1"
     yield
     torch.set_num_threads(previous)
+    if previous_env is None:
+        os.environ.pop("OMP_NUM_THREADS", None)
+    else:
+        os.environ["OMP_NUM_THREADS"] = previous_env

@@ -40,6 +40,7 @@ from torch import Tensor, nn
 
 from ..errors import OptionError
 from .normalize import EPS, Normalizer
+from .position import SinusoidalPositionEmbedding2d, sine_position_encoding_1d
 from .resnet import ResNet18
 
 #: The batch keys (shared with the SST policy and the training loop).
@@ -175,45 +176,6 @@ def act_preset(name: str, **overrides: Any) -> ACTConfig:
     config = replace(_PRESETS[name], **overrides)
     config.validate()
     return config
-
-
-# --------------------------------------------------------------------------------------------
-# Position encodings.
-
-
-def sine_position_encoding_1d(n_positions: int, dim: int) -> Tensor:
-    """The fixed 1-D sine encoding (Vaswani et al.): (n_positions, dim) float32 with
-    ``pe[p, j] = sin(p / 10000^(2⌊j/2⌋/dim))`` at even j and ``cos(…)`` at odd j."""
-    pos = torch.arange(n_positions, dtype=torch.float64)[:, None]
-    j = torch.arange(dim)
-    angle = pos / 10000.0 ** (2 * torch.div(j, 2, rounding_mode="floor") / dim).to(torch.float64)
-    return torch.where(j % 2 == 0, torch.sin(angle), torch.cos(angle)).to(torch.float32)
-
-
-class SinusoidalPositionEmbedding2d(nn.Module):
-    """The DETR-style 2-D sine encoding of a feature map: the positions 1…h (rows) and 1…w
-    (columns) normalised to (0, 2π], each encoded with ``dimension`` channels interleaving
-    sin and cos of ``pos / 10000^(2⌊j/2⌋/dimension)``; the y half comes first, then the x half."""
-
-    def __init__(self, dimension: int, temperature: float = 10000.0, eps: float = 1e-6):
-        super().__init__()
-        if dimension % 2:
-            raise ValueError(f"the 2-D sine PE needs an even dimension per axis, got {dimension}")
-        self.dimension, self.temperature, self.eps = dimension, temperature, eps
-
-    def _axis(self, n: int, device: torch.device) -> Tensor:
-        pos = torch.arange(1, n + 1, dtype=torch.float32, device=device)
-        pos = pos / (n + self.eps) * (2 * math.pi)
-        freq = self.temperature ** (2 * (torch.arange(self.dimension // 2, device=device)) / self.dimension)
-        angle = pos[:, None] / freq  # (n, dimension / 2)
-        return torch.stack((angle.sin(), angle.cos()), dim=-1).flatten(1)  # (n, dimension): sin, cos, sin, …
-
-    def forward(self, feature_map: Tensor) -> Tensor:
-        """``feature_map``: (B, C, h, w) → (1, 2·dimension, h, w) (only its size is used)."""
-        h, w = feature_map.shape[-2:]
-        pe_y = self._axis(h, feature_map.device)[:, None, :].expand(h, w, self.dimension)
-        pe_x = self._axis(w, feature_map.device)[None, :, :].expand(h, w, self.dimension)
-        return torch.cat((pe_y, pe_x), dim=-1).permute(2, 0, 1)[None].to(feature_map.dtype)
 
 
 # --------------------------------------------------------------------------------------------

@@ -11,7 +11,6 @@ view on the right half, plus the fixed 2-D sine encoding of that grid (POLICY.md
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -19,29 +18,7 @@ from torch import Tensor, nn
 
 from ..model.layers import Mlp
 from .config import CONNECTOR_NAMES, PolicyConfig, PolicyConfigError
-
-#: ACT's ``ACTSinusoidalPositionEmbedding2d`` constants.
-_TEMPERATURE = 10000.0
-_EPS = 1e-6
-
-
-def sine_position_embedding_2d(height: int, width: int, dim: int) -> Tensor:
-    """ACT's fixed 2-D sine encoding of an (height, width) grid → (height·width, dim) float32,
-    row-major. Positions (1-based) are normalised to (0, 2π]; the first dim/2 channels encode y
-    and the last dim/2 encode x, each as [sin(p/T^(0/D)), cos(p/T^(0/D)), sin(p/T^(2/D)), ...]
-    with D = dim/2 and T = 10000."""
-    half = dim // 2
-    ys = torch.arange(1, height + 1, dtype=torch.float32) / (height + _EPS) * (2 * math.pi)
-    xs = torch.arange(1, width + 1, dtype=torch.float32) / (width + _EPS) * (2 * math.pi)
-    inv_freq = _TEMPERATURE ** (2 * (torch.arange(half, dtype=torch.float32) // 2) / half)
-
-    def encode(p: Tensor) -> Tensor:
-        angles = p[:, None] / inv_freq  # (n, half)
-        return torch.stack((angles[:, 0::2].sin(), angles[:, 1::2].cos()), dim=-1).flatten(1)
-
-    pe_y = encode(ys)[:, None, :].expand(height, width, half)
-    pe_x = encode(xs)[None, :, :].expand(height, width, half)
-    return torch.cat((pe_y, pe_x), dim=-1).reshape(height * width, dim)
+from .position import sine_position_embedding_2d
 
 
 def side_by_side(left: Tensor, right: Tensor, grid: tuple[int, int]) -> Tensor:

@@ -24,8 +24,6 @@ from model_reference import TINY_LAYOUT, TINY_STRING, official_layout
 from surgical3d.errors import CheckpointError
 from surgical3d.model import load_checkpoint
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 class RunsShell:
     """Unpickles to ``os.system(command)``: what a malicious checkpoint carries."""

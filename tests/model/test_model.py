@@ -30,9 +30,6 @@ DUST3R_STRING = official_args_model(LISTINGS["dust3r-vitl-512-dpt"])
 MAST3R_STRING = official_args_model(LISTINGS["mast3r-vitl-512"])
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 @pytest.fixture(scope="module")
 def tiny() -> GeometryTransformer:
     torch.manual_seed(0)

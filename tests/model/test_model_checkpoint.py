@@ -38,9 +38,6 @@ class NotAllowListed:
     """A pickled object outside torch's weights-only allow-list."""
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 def make_views(batch: int = 1) -> tuple[dict, dict]:
     gen = torch.Generator().manual_seed(11)
     shape = torch.tensor([[48, 64]] * batch)

@@ -49,7 +49,7 @@ def expert_row(small, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def sst_run(tmp_path_factory, one_torch_thread):
+def sst_run(tmp_path_factory):
     """A tiny untrained SST policy saved as a run folder (48x64 per eye, chunks of 5)."""
     import torch
 

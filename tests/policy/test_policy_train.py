@@ -13,8 +13,6 @@ import pytest
 from surgical3d.errors import CheckpointError, DatasetError, OptionError
 from surgical3d.recipe import load_recipe
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 RECIPE = "surgical3d/recipes/demo_peg_pickup.toml"
 # 128x96 per eye (the tiny SST's input) and a quicker expert: episodes of 33-38 frames.
 FAST = [

@@ -22,8 +22,6 @@ from surgical3d.model.vggt import build_vggt, save_vggt_checkpoint
 from surgical3d.pseudolabel import labelers, pseudolabel_dataset
 from surgical3d.pseudolabel.labelers.vggt import VGGTLabeler, confidence_from_conf
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 FAST = {
     "device": "cpu",
     "min_confidence": 0.0,
