@@ -12,7 +12,7 @@ batches them.
 from .dataset import StereoPairs, StreamingStereoPairs, largest_remainder, shuffle_buffer_order
 from .geometry import DUST3R_512, CropResize, parse_resolution, plan_crop, pointmap, resize_depth
 from .index import ShardIndex, build_index, resolve_source
-from .views import DUST3R_JITTER, ViewOptions, color_jitter, make_pair
+from .views import DUST3R_JITTER, ViewOptions, color_jitter, make_pair, rgb_u8
 
 __all__ = [
     "DUST3R_512",
@@ -31,5 +31,6 @@ __all__ = [
     "pointmap",
     "resize_depth",
     "resolve_source",
+    "rgb_u8",
     "shuffle_buffer_order",
 ]

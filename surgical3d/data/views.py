@@ -159,6 +159,13 @@ def _normalised_rgb(bgr: np.ndarray, jitter: tuple[float, float, float, float] |
     return chw.mul_(2.0).sub_(1.0)
 
 
+def rgb_u8(img) -> np.ndarray:
+    """A view's ``img`` (3, H, W) tensor in [-1, 1] → (H, W, 3) uint8 RGB: the exact inverse of
+    the loader's normalisation (without colour jitter)."""
+    x = (img.numpy().transpose(1, 2, 0) + 1.0) * 127.5
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
 def make_pair(
     row: dict[str, Any], resolution: tuple[int, int] | None, rng: np.random.Generator, options: ViewOptions
 ) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -36,6 +36,7 @@ from ..errors import OptionError
 from .baselines import SGBM_PARAMS, constant_prediction, is_rectified_pair, sgbm_depth
 from .figures import colour_depth, colour_error, error_vs_depth_plot, png_bytes, worst_rows_sheet
 from .metrics import METRICS, MIN_DEPTH_M, MODES, depth_metrics, evaluation_mask, prepare
+from .predict import load_model, predict_pair
 
 log = logging.getLogger(__name__)
 
@@ -64,20 +65,6 @@ def _check(depth_cap_m: float | None, max_rows: int | None) -> None:
         raise OptionError("--max-rows", max_rows, "must be >= 1")
 
 
-def _model(model_or_checkpoint: Any, device: str) -> tuple[Any, str | None]:
-    from ..model import load_checkpoint
-
-    if isinstance(model_or_checkpoint, str | Path):
-        return load_checkpoint(model_or_checkpoint, device).model, str(model_or_checkpoint)
-    return model_or_checkpoint.to(device), None
-
-
-def _rgb_u8(img) -> np.ndarray:
-    """A view's ``img`` (3, H, W) in [-1, 1] → (H, W, 3) uint8 RGB (the loader's exact inverse)."""
-    x = (img.numpy().transpose(1, 2, 0) + 1.0) * 127.5
-    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
-
-
 def _pts_error(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> float | None:
     if not mask.any():
         return None
@@ -100,14 +87,11 @@ def evaluate_dataset(
     StereoPairs reads; ``split`` None = all shards) at ``resolution``; ``depth_cap_m`` leaves out
     ground truth beyond it and clips predictions to it; ``max_rows`` evaluates the first rows
     only. Writes the files listed in the module doc into ``out_dir``; returns the summary."""
-    import torch
-
-    from ..data import StereoPairs
+    from ..data import StereoPairs, rgb_u8
     from ..dataset import atomic_write
 
     _check(depth_cap_m, max_rows)
-    net, checkpoint = _model(model, device)
-    net.eval()
+    net, checkpoint = load_model(model, device)
     ds = StereoPairs(data, split=split, resolution=resolution, swap_prob=0.0, crop="center")
     n = len(ds) if max_rows is None else min(len(ds), max_rows)
     out = Path(out_dir)
@@ -138,17 +122,13 @@ def evaluate_dataset(
         if not mask.any():
             skipped += 1
             continue
-        batch = [{"img": v["img"][None], "true_shape": torch.as_tensor(v["true_shape"])[None]} for v in (v1, v2)]
-        with torch.no_grad():
-            r1, r2 = net({k: t.to(device) for k, t in batch[0].items()}, {k: t.to(device) for k, t in batch[1].items()})
-        pts1 = r1["pts3d"][0].float().cpu().numpy()
-        pts2 = r2["pts3d_in_other_view"][0].float().cpu().numpy()
+        pts1, pts2 = predict_pair(net, v1, v2, device)
         pred = pts1[..., 2].astype(np.float64)
         rec: dict[str, Any] = dict.fromkeys(columns)
         K1, K2 = v1["camera_intrinsics"].astype(np.float64), v2["camera_intrinsics"].astype(np.float64)
         T12 = v2["camera_pose"].astype(np.float64)
         stereo = is_rectified_pair(K1, K2, T12)
-        sgbm = sgbm_depth(_rgb_u8(v1["img"]), _rgb_u8(v2["img"]), K1, K2, float(T12[0, 3])) if stereo else None
+        sgbm = sgbm_depth(rgb_u8(v1["img"]), rgb_u8(v2["img"]), K1, K2, float(T12[0, 3])) if stereo else None
         mask_s = mask & (sgbm > 0) if sgbm is not None else np.zeros_like(mask)
         rec.update(
             sample_id=v1["instance"].rsplit("/", 1)[0],
@@ -162,7 +142,7 @@ def evaluate_dataset(
             stereo=stereo,
         )
         const = constant_prediction(gt.shape, constant)
-        preds = {"model": pred, "constant_median": const, "sgbm": sgbm}
+        preds: dict[str, Any] = {"model": pred, "constant_median": const, "sgbm": sgbm}  # sgbm: None off stereo
         scales: dict[tuple[str, str], float] = {}
         for pixels, m, names in (("all", mask, ("model", "constant_median")), ("sgbm", mask_s, tuple(preds))):
             if not m.any():
@@ -214,7 +194,7 @@ def evaluate_dataset(
             err[mask] = np.abs(p_full[mask] - gt[mask]) / gt[mask]
             glo, ghi = float(gt[mask].min()), float(gt[mask].max())
             tiles = [
-                _rgb_u8(v1["img"]),
+                rgb_u8(v1["img"]),
                 colour_depth(gt, glo, ghi),
                 colour_depth(p_full, glo, ghi),
                 colour_error(err, mask),
