@@ -14,9 +14,9 @@ system-packages:  ## apt-get the OpenGL libraries (skipped when present)
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $(SYSTEM_PACKAGES); fi
 
-install: system-packages  ## system packages + CPU torch + surgical3d (editable) with dev, interop and ray extras
+install: system-packages  ## system packages + CPU torch + surgical3d (editable) with dev, interop, ray and view extras
 	$(PIP) install -q "torch==2.13.0"
-	$(PIP) install -q -e ".[dev,interop,ray]"
+	$(PIP) install -q -e ".[dev,interop,ray,view]"
 	@# pyrender pins PyOpenGL 3.1.0, which cannot drive OSMesa; 3.1.10 renders with EGL and OSMesa.
 	$(PIP) install -q "PyOpenGL==3.1.10" 2>&1 | grep -v "pyrender .* requires PyOpenGL==3.1.0" || true
 	$(PYTHON) -c "import surgical3d, pyrender, pxr, torch; print('surgical3d', surgical3d.__version__, 'torch', torch.__version__)"

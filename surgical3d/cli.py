@@ -384,6 +384,56 @@ def evaluate(
         typer.echo(line, err=True)
 
 
+@app.command()
+def view(
+    data: Annotated[Path, typer.Argument(help="A dataset (synthetic, pseudo or real rows).")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="The .rrd file (default: DIR/view.rrd).")] = None,
+    rows: Annotated[str | None, typer.Option(help="Rows to log, e.g. 0,3,5-9 (default: the first 8).")] = None,
+    split: Annotated[str | None, typer.Option(help="Split to read (default: all shards).")] = None,
+    max_points: Annotated[int, typer.Option(help="At most this many points per point cloud.")] = 100_000,
+    checkpoint: Annotated[
+        Path | None, typer.Option(help="Also log this model's prediction (official MASt3R/DUSt3R or ours).")
+    ] = None,
+    resolution: Annotated[str, typer.Option(help="The prediction's size: 512 (aspect buckets) or WxH.")] = "512",
+    pred_mode: Annotated[
+        str, typer.Option(help="scaled (median scaled, as evaluate) or metric (as predicted).")
+    ] = "scaled",
+    device: Annotated[str, typer.Option(help="torch device.")] = "cpu",
+    debug: Debug = False,
+    quiet: Quiet = False,
+) -> None:
+    """Write a Rerun recording of a dataset (cameras, images, depth, point clouds, a prediction).
+
+    Open it with ``rerun DIR/view.rrd``. Needs the view extra of the package (rerun-sdk)."""
+    _set_flags(debug, quiet)
+    from .view import parse_rows, view_dataset
+
+    with _user_errors():
+        chosen = parse_rows(rows) if rows is not None else None
+        res: int | tuple[int, int] = int(resolution) if resolution.isdigit() else _parse_resolution(resolution)
+        bar = _Progress("view", unit="row")
+        try:
+            result = view_dataset(
+                data,
+                out,
+                rows=chosen,
+                split=split,
+                max_points=max_points,
+                model=checkpoint,
+                resolution=res,
+                pred_mode=pred_mode,
+                device=device,
+                progress=bar,
+            )
+        finally:
+            bar.close()
+        pred = f", {result.predicted_points} predicted" if result.checkpoint else ""
+        typer.echo(
+            f"{result.path}: {len(result.rows)} rows, {result.points} points{pred}; open it with `rerun {result.path}`",
+            err=True,
+        )
+
+
 @app.command("import")
 def import_(
     inputs: Annotated[list[Path], typer.Argument(help="Folders of real recordings with ground-truth depth.")],

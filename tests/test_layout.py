@@ -29,6 +29,7 @@ LAYERS = {
     "groundtruth": 5,
     "demos": 5,
     "policy": 6,
+    "view": 6,
     "cli": 7,
     "__init__": 0,
 }
