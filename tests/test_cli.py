@@ -9,7 +9,7 @@ from typing import Annotated
 
 import pytest
 import typer
-from helpers import cli
+from helpers import ROOT, cli
 from typer.testing import CliRunner
 
 from surgical3d.cli import bind_options
@@ -150,6 +150,14 @@ def test_the_command_line_starts_without_importing_torch_or_usd():
     code = "import sys, surgical3d.cli; print(sorted(m for m in ('torch', 'pxr') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_python_dash_m_surgical3d_is_the_command_line():
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "surgical3d", "recipes"], capture_output=True, text=True, cwd=ROOT)
+    assert res.returncode == 0 and "quickstart" in res.stdout, res.stderr
 
 
 def test_policy_commands_are_thin_and_speak_one_line_errors(tmp_path):
