@@ -31,6 +31,7 @@ LAYERS = {
     "policy": 6,
     "view": 6,
     "cli": 7,
+    "__main__": 8,  # python -m surgical3d: the command line
     "__init__": 0,
 }
 
