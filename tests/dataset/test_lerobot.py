@@ -475,7 +475,7 @@ def test_finalize_killed_then_rerun(tmp_path, ds, monkeypatch, kill_at, over_old
     """A finalize killed before its n-th file write (data, episodes, tasks, stats, info.json), fresh
     or over a finished dataset of other episodes, leaves no dataset marker; rerunning it gives the
     clean bytes."""
-    import surgical3d.dataset.lerobot as lerobot_module
+    import surgical3d.dataset.lerobot.writer as lerobot_module
 
     staging = tmp_path / "staging"
     for e in range(3):
