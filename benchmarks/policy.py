@@ -51,6 +51,23 @@ def row(name: str, res: dict) -> str:
     return f"| {name:28s} | {fmt(res):18s} | {cells[0]:18s} | {cells[1]:18s} |"
 
 
+def train_config(args, demos: Path, run: Path, **variant):
+    """The one training budget every row gets: tiny preset, ``--steps`` at ``--batch-size``."""
+    from surgical3d.policy.train import PolicyTrainConfig
+
+    return PolicyTrainConfig(
+        data=str(demos),
+        out=str(run),
+        preset="tiny",
+        steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        num_threads=1,
+        save_every=args.steps,
+        **variant,
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--recipe", default="demo_peg_pickup")
@@ -79,7 +96,7 @@ def main() -> None:
 
     from surgical3d.demos import generate_demos
     from surgical3d.policy.evaluate import eval_policy
-    from surgical3d.policy.train import PolicyTrainConfig, train_policy
+    from surgical3d.policy.train import train_policy
     from surgical3d.synth import load_recipe, render_dataset
     from surgical3d.train import FinetuneConfig, finetune
 
@@ -134,18 +151,7 @@ def main() -> None:
     for name in args.variants.split(","):
         t = time.perf_counter()
         run = work / f"run-{name}"
-        cfg = PolicyTrainConfig(
-            data=str(demos),
-            out=str(run),
-            preset="tiny",
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            num_threads=1,
-            save_every=args.steps,
-            **variants[name],
-        )
-        fin = train_policy(cfg)
+        fin = train_policy(train_config(args, demos, run, **variants[name]))
         t_train = time.perf_counter() - t
         res = eval_policy(str(run), recipe, args.eval_start, args.eval_episodes, **evalargs)
         results[name] = res
@@ -196,22 +202,11 @@ def overfit(args, recipe, demos: Path, work: Path) -> None:
     from surgical3d.policy.checkpoint import load_policy
     from surgical3d.policy.data import DemoFrames
     from surgical3d.policy.evaluate import eval_policy
-    from surgical3d.policy.train import PolicyTrainConfig, train_policy
+    from surgical3d.policy.train import train_policy
 
     run = work / "run-overfit"
-    cfg = PolicyTrainConfig(
-        data=str(demos),
-        out=str(run),
-        preset="tiny",
-        steps=args.steps,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        num_threads=1,
-        save_every=args.steps,
-        reset=True,
-    )
     t = time.perf_counter()
-    fin = train_policy(cfg)
+    fin = train_policy(train_config(args, demos, run, reset=True))
     t_train = time.perf_counter() - t
     loaded = load_policy(run)
     frames = DemoFrames(demos, loaded.chunk_size, loaded.image_size)
