@@ -17,7 +17,14 @@ from .io import (
     load_vggt_state_dict,
     save_vggt_checkpoint,
 )
-from .network import VGGT, build_vggt, pose_encoding_to_extri_intri, quaternion_to_matrix, unproject_depth_map
+from .network import VGGT, build_vggt
+from .pose import (
+    extri_intri_to_pose_encoding,
+    matrix_to_quaternion,
+    pose_encoding_to_extri_intri,
+    quaternion_to_matrix,
+    unproject_depth_map,
+)
 
 __all__ = [
     "TRACK_HEAD_PREFIX",
@@ -25,10 +32,12 @@ __all__ = [
     "LoadedVGGTCheckpoint",
     "VGGTConfig",
     "build_vggt",
+    "extri_intri_to_pose_encoding",
     "infer_vggt_config",
     "is_vggt_state_dict",
     "load_vggt_checkpoint",
     "load_vggt_state_dict",
+    "matrix_to_quaternion",
     "pose_encoding_to_extri_intri",
     "quaternion_to_matrix",
     "register_vggt_preset",

@@ -308,6 +308,7 @@ def save_vggt_checkpoint(model: VGGT, path: str | Path) -> Path:
             st_torch.save_file(state, str(tmp), metadata={"format": "pt"})
         else:
             torch.save(state, tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes it 0600; a checkpoint is as readable as any other file
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -1,4 +1,4 @@
-"""The VGGT model: aggregator plus camera, depth and point heads, and the pose-encoding helpers.
+"""The VGGT model: aggregator plus camera, depth and point heads (pose encodings: :mod:`.pose`).
 
 ``VGGT(cfg)(images)`` returns the official prediction dict (VGGT.md §8). Pose encodings are
 [t_x, t_y, t_z, q_x, q_y, q_z, q_w, fov_h, fov_w]: the translation and rotation of the
@@ -16,6 +16,9 @@ from torch import Tensor, nn
 from .aggregator import Aggregator
 from .config import VGGTConfig, vggt_preset_config
 from .heads import CameraHead, DPTHead
+from .pose import pose_encoding_to_extri_intri, quaternion_to_matrix, unproject_depth_map
+
+__all__ = ["VGGT", "build_vggt", "pose_encoding_to_extri_intri", "quaternion_to_matrix", "unproject_depth_map"]
 
 
 class VGGT(nn.Module):
@@ -94,62 +97,3 @@ def build_vggt(preset: str | VGGTConfig = "vggt-1b", **overrides: Any) -> VGGT:
     """A randomly initialised VGGT from a preset name (``vggt-1b``, ``vggt-tiny``) or a config."""
     cfg = vggt_preset_config(preset, **overrides) if isinstance(preset, str) else preset.replace(**overrides)
     return VGGT(cfg)
-
-
-# --------------------------------------------------------------------------------------------
-# Pose encoding
-
-
-def quaternion_to_matrix(quaternion: Tensor) -> Tensor:
-    """(..., 4) XYZW (scalar last, need not be unit) -> (..., 3, 3) rotation, s = 2 / |q|^2."""
-    x, y, z, w = quaternion.unbind(-1)
-    s = 2.0 / (quaternion * quaternion).sum(-1)
-    rows = (
-        1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w),
-        s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w),
-        s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y),
-    )  # fmt: skip
-    return torch.stack(rows, dim=-1).reshape(*quaternion.shape[:-1], 3, 3)
-
-
-def pose_encoding_to_extri_intri(pose_enc: Tensor, image_size_hw: tuple[int, int]) -> tuple[Tensor, Tensor]:
-    """Decode (B, S, 9) pose encodings for the model input size (H, W).
-
-    Returns extrinsics (B, S, 3, 4) = [R | t], camera-from-world in OpenCV axes, and
-    intrinsics (B, S, 3, 3) with f_y = (H/2)/tan(fov_h/2), f_x = (W/2)/tan(fov_w/2) and the
-    principal point (W/2, H/2), no skew.
-    """
-    if pose_enc.shape[-1] != 9:
-        raise ValueError(f"pose_enc must end in 9 values, got {tuple(pose_enc.shape)}")
-    height, width = image_size_hw
-    rotation = quaternion_to_matrix(pose_enc[..., 3:7])
-    extrinsics = torch.cat((rotation, pose_enc[..., :3, None]), dim=-1)
-    fy = (height / 2.0) / torch.tan(pose_enc[..., 7] / 2.0)
-    fx = (width / 2.0) / torch.tan(pose_enc[..., 8] / 2.0)
-    intrinsics = torch.zeros(*pose_enc.shape[:-1], 3, 3, dtype=pose_enc.dtype, device=pose_enc.device)
-    intrinsics[..., 0, 0], intrinsics[..., 1, 1] = fx, fy
-    intrinsics[..., 0, 2], intrinsics[..., 1, 2] = width / 2.0, height / 2.0
-    intrinsics[..., 2, 2] = 1.0
-    return extrinsics, intrinsics
-
-
-def unproject_depth_map(depth: Tensor, extrinsics: Tensor, intrinsics: Tensor) -> Tensor:
-    """World points (..., H, W, 3) from z-depth (..., H, W[, 1]) and (..., 3, 4) / (..., 3, 3) cameras.
-
-    Pixel (u, v) = (column, row) integer indices (no +0.5): camera point
-    ((u - c_x) d / f_x, (v - c_y) d / f_y, d), world point R^T (camera point - t).
-    """
-    if depth.shape[-1] == 1 and depth.ndim == extrinsics.ndim + 1:
-        depth = depth[..., 0]
-    height, width = depth.shape[-2:]
-    v, u = torch.meshgrid(
-        torch.arange(height, dtype=depth.dtype, device=depth.device),
-        torch.arange(width, dtype=depth.dtype, device=depth.device),
-        indexing="ij",
-    )
-    k = intrinsics[..., None, None, :, :]
-    x = (u - k[..., 0, 2]) * depth / k[..., 0, 0]
-    y = (v - k[..., 1, 2]) * depth / k[..., 1, 1]
-    cam = torch.stack((x, y, depth), dim=-1)
-    rotation, translation = extrinsics[..., None, None, :, :3], extrinsics[..., None, None, :, 3]
-    return ((cam - translation)[..., None, :] @ rotation)[..., 0, :]
