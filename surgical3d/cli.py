@@ -304,22 +304,31 @@ def _finetune_options() -> type:
     skip=("extra",),
 )
 def finetune(
-    options: OptionsFile = None,
+    config: Annotated[
+        str | None,
+        typer.Option(
+            "--config",
+            "--options",
+            help="TOML file of options (keys: the FinetuneConfig field names), or a shipped one by name "
+            "(surgical3d/recipes/finetune/, e.g. vggt_heads_cpu). Flags and --set override it.",
+        ),
+    ] = None,
     set_: SetOptions = None,
     debug: Debug = False,
     quiet: Quiet = False,
     values: dict[str, Any] | None = None,
 ) -> None:
-    """Finetune the geometry transformer with ConfLoss(Regr3D) on surgical3d shards (resumes).
+    """Finetune the geometry transformer (ConfLoss(Regr3D)) or VGGT (``--preset vggt-*``: depth,
+    point and camera losses; ``--freeze aggregator`` trains its heads) on surgical3d shards (resumes).
 
     Every field of FinetuneConfig is a flag (``--data`` and ``--weight`` repeat; ``--resolution
-    WxH``), or a key of the ``--options`` TOML file."""
+    WxH``), or a key of the ``--config`` TOML file."""
     _set_flags(debug, quiet)
-    from .train import FinetuneConfig
     from .train import finetune as run_finetune
+    from .train.config import load_finetune_config
 
     with _user_errors():
-        cfg = load_config(FinetuneConfig, options, list(set_ or []), values)
+        cfg = load_finetune_config(config, list(set_ or []), values)
         res = run_finetune(cfg, show_progress=not _STATE["quiet"])
     after = res.get("after", {})
     typer.echo(

@@ -138,6 +138,13 @@ def test_shipped_recipes_and_templates_are_package_data():
     pyproject = tomllib.loads((PKG.parent / "pyproject.toml").read_text())
     data = pyproject["tool"]["setuptools"]["package-data"]
     assert "recipes/*.toml" in data["surgical3d"] and "scenes/*.usda" in data["surgical3d.synth"]
+    # The finetune option files (``--config NAME``) are package data too, apart from the recipes.
+    from surgical3d.train.config import SHIPPED_FINETUNE_DIR, shipped_finetune_configs
+
+    assert SHIPPED_FINETUNE_DIR == PKG / "recipes" / "finetune" and "recipes/finetune/*.toml" in data["surgical3d"]
+    assert "vggt_heads_cpu" in shipped_finetune_configs() and not set(shipped_finetune_configs()) & set(
+        shipped_recipes()
+    )
 
 
 def test_documents_the_docstrings_cite_are_in_the_repository():

@@ -1,14 +1,38 @@
-"""``FinetuneConfig``: every option of a finetuning run (stored in RUN/config.json). No torch here,
-so the command line can build its flags from this dataclass without importing torch."""
+"""``FinetuneConfig``: every option of a finetuning run (stored in RUN/config.json), and the
+option files it loads from (``--config``; shipped ones in ``surgical3d/recipes/finetune/``). No
+torch here, so the command line can build its flags from this dataclass without importing torch.
+
+Two model families train through the same loop: the MASt3R-style geometry transformer (presets
+``tiny``, ``dust3r-vitl-512-dpt``, ``mast3r-vitl-512``) and VGGT (presets ``vggt-*``). The
+preset name picks the family; ``--freeze`` and the resolution rules depend on it.
+"""
 
 from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 from ..errors import OptionError
+from ..recipe import SHIPPED_RECIPES_DIR, load_config
+
+#: Shipped finetune option files: ``--config NAME`` finds ``NAME.toml`` here.
+SHIPPED_FINETUNE_DIR = SHIPPED_RECIPES_DIR / "finetune"
+#: What ``--freeze`` may name, per model family.
+FREEZE_CHOICES = {"geometry": ("none", "encoder"), "vggt": ("none", "aggregator")}
+#: The training size (W, H) when ``resolution`` is not given: the CPU-sized crop of the tiny
+#: geometry runs, and VGGT's 518-pixel training width (4:3, both sides multiples of its patch 14).
+DEFAULT_RESOLUTION = {"geometry": (64, 48), "vggt": (518, 392)}
+#: Side that the training width and height must be multiples of.
+RESOLUTION_MULTIPLE = {"geometry": 16, "vggt": 14}
+_FAMILY_NAMES = {"geometry": "the MASt3R-style geometry transformer", "vggt": "VGGT"}
+
+
+def model_family(preset: str) -> str:
+    """'vggt' for the VGGT presets (``vggt-tiny``, ``vggt-1b``, any ``vggt-*``), else 'geometry'."""
+    return "vggt" if preset.startswith("vggt") else "geometry"
 
 
 @dataclass(frozen=True)
@@ -18,9 +42,11 @@ class FinetuneConfig:
     data: list[str]  # dataset directories (or shard files, globs), mixed by ``weights``
     out: str  # run directory: checkpoints, metrics.csv, config.json
     weights: list[float] | None = None  # mixing weights, one per --data
-    preset: str = "tiny"  # tiny | dust3r-vitl-512-dpt | mast3r-vitl-512
-    init: str | None = None  # checkpoint to start from (official .pth, ours, or safetensors)
-    resolution: tuple[int, int] = (64, 48)  # training crop (W, H), multiples of 16
+    preset: str = "tiny"  # tiny | dust3r-vitl-512-dpt | mast3r-vitl-512 | vggt-tiny | vggt-1b (picks the family)
+    init: str | None = None  # checkpoint to start from (official .pth / model.pt, ours, or safetensors)
+    resolution: tuple[int, int] | None = (
+        None  # training crop (W, H): multiples of 16 (default 64x48); VGGT 14 (518x392)
+    )
     steps: int = 100  # optimizer steps
     batch_size: int = 4  # pairs per batch
     accum_steps: int = 1  # gradient accumulation: batches per optimizer step
@@ -31,7 +57,7 @@ class FinetuneConfig:
     betas: tuple[float, float] = (0.9, 0.95)  # AdamW
     alpha: float = 0.2  # ConfLoss
     norm_mode: str = "?avg_dis"  # metric datasets keep their scale (MASt3R)
-    freeze: str = "none"  # none | encoder
+    freeze: str = "none"  # none | encoder (MASt3R-style) | aggregator (VGGT: train the camera, depth, point heads)
     eval_every: int = 50  # steps between held-out evaluations
     eval_batches: int = 8  # held-out batches per evaluation
     checkpoint_every: int = 50  # steps between checkpoints
@@ -49,19 +75,68 @@ class FinetuneConfig:
             raise OptionError("--weight", self.weights, f"give one weight per --data ({len(self.data)})")
         if self.weights is not None and not all(w > 0 and math.isfinite(w) for w in self.weights):
             raise OptionError("--weight", self.weights, "every weight must be a finite number > 0")
-        w, h = self.resolution
-        if w % 16 or h % 16 or w <= 0 or h <= 0:
-            raise OptionError("--resolution", f"{w}x{h}", "width and height must be positive multiples of 16")
+        family = model_family(self.preset)
+        w, h = self.training_size()
+        multiple = RESOLUTION_MULTIPLE[family]
+        if w % multiple or h % multiple or w <= 0 or h <= 0:
+            rule = f"width and height must be positive multiples of {multiple}"
+            raise OptionError("--resolution", f"{w}x{h}", rule + (" (the VGGT patch)" if family == "vggt" else ""))
         for name in ("steps", "batch_size", "accum_steps", "eval_every", "checkpoint_every", "eval_batches"):
             if getattr(self, name) < 1:
                 raise OptionError(f"--{name.replace('_', '-')}", getattr(self, name), "must be >= 1")
-        if self.freeze not in ("none", "encoder"):
-            raise OptionError("--freeze", self.freeze, "must be 'none' or 'encoder'")
+        choices = FREEZE_CHOICES[family]
+        if self.freeze not in choices:
+            other = [f for f, c in FREEZE_CHOICES.items() if self.freeze in c and f != family]
+            hint = f" ('{self.freeze}' is for {_FAMILY_NAMES[other[0]]})" if other else ""
+            raise OptionError(
+                "--freeze",
+                self.freeze,
+                f"must be {' or '.join(repr(c) for c in choices)} for {_FAMILY_NAMES[family]} "
+                f"(--preset {self.preset}){hint}",
+            )
         if self.amp not in ("auto", "bf16", "none"):
             raise OptionError("--amp", self.amp, "must be 'auto', 'bf16' or 'none'")
         if self.device not in ("auto", "cpu", "cuda"):
             raise OptionError("--device", self.device, "must be 'auto', 'cpu' or 'cuda'")
 
+    def training_size(self) -> tuple[int, int]:
+        """``resolution``, or the family's default when it is not given."""
+        size = self.resolution if self.resolution is not None else DEFAULT_RESOLUTION[model_family(self.preset)]
+        return (int(size[0]), int(size[1]))
+
+    def resolved(self) -> FinetuneConfig:
+        """The same options with the resolution filled in (what a run stores and compares)."""
+        return replace(self, resolution=self.training_size())
+
     def stored(self) -> dict[str, Any]:
         """The configuration as RUN/config.json holds it (JSON values; ``reset`` left out)."""
         return {k: v for k, v in json.loads(json.dumps(asdict(self))).items() if k != "reset"}
+
+
+def resolve_finetune_config(name_or_path: str | Path) -> Path:
+    """An option file: ``name_or_path`` itself when it exists (or names a folder), else the
+    shipped file of that name (``vggt_heads_cpu`` or ``vggt_heads_cpu.toml``), else the path as
+    given (reading it fails with the shipped names listed)."""
+    path = Path(name_or_path)
+    if path.exists() or len(path.parts) != 1:
+        return path
+    shipped = shipped_finetune_configs().get(path.stem if path.suffix == ".toml" else path.name)
+    return shipped if shipped is not None else path
+
+
+def shipped_finetune_configs() -> dict[str, Path]:
+    """Name -> file of every finetune option file shipped with the package."""
+    return {p.stem: p for p in sorted(SHIPPED_FINETUNE_DIR.glob("*.toml"))}
+
+
+def load_finetune_config(
+    config: str | Path | None = None, overrides: list[str] | None = None, values: dict[str, Any] | None = None
+) -> FinetuneConfig:
+    """FinetuneConfig from its defaults < the TOML file ``config`` (a path or a shipped name;
+    keys are the field names, unknown keys refused) < ``--set`` ``overrides`` < explicit flags
+    (``values``). Errors are OptionError naming the file and key."""
+    path = None if config is None else resolve_finetune_config(config)
+    if path is not None and not path.is_file() and len(path.parts) == 1 and path.suffix in ("", ".toml"):
+        names = sorted(shipped_finetune_configs())
+        raise OptionError("--config", str(config), f"no such file or shipped finetune config (shipped: {names})")
+    return load_config(FinetuneConfig, path, overrides, values)

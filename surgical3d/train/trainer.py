@@ -1,9 +1,12 @@
-"""``finetune``: train the geometry transformer on surgical3d shards with ConfLoss(Regr3D).
+"""``finetune``: train a geometry model on surgical3d shards — the MASt3R-style geometry
+transformer with ConfLoss(Regr3D), or VGGT with its depth, point and camera losses (the model
+family's side, chosen by the preset, is a :class:`.family.ModelFamily`; the loop is this one).
 
 AdamW with the published settings (betas 0.9 / 0.95, weight decay 0.05 except norms and
 biases), linear warm-up then cosine decay per step, gradient accumulation, bf16 autocast on
-CUDA (the DPT heads always run in fp32), optional encoder freezing, a checkpoint every N steps in
-the official MASt3R layout plus the optimizer state (resume continues the same trajectory),
+CUDA (the DPT heads always run in fp32), optional encoder (or VGGT aggregator) freezing, a
+checkpoint every N steps in the family's official layout plus the optimizer state (resume
+continues the same trajectory),
 held-out evaluation (AbsRel and δ<1.25 after per-image median scaling, metric point-map error),
 metrics to CSV (and TensorBoard when installed) and a progress bar.
 
@@ -14,7 +17,6 @@ are dropped, so an interrupted run ends with the same files as one that was not.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -29,11 +31,10 @@ import torch
 from ..data import StereoPairs
 from ..dataset import LOCK_FILE, DirLock, atomic_write, remove_stale_temporaries
 from ..errors import CheckpointError, DatasetError, OptionError
-from ..model import GeometryTransformer, build, load_checkpoint, save_checkpoint
-from ..model.checkpoint import canonicalize_state_dict
-from .config import FinetuneConfig
-from .losses import ConfLoss, Regr3D, l21
+from .config import FinetuneConfig, model_family
+from .family import GeometryFamily, ModelFamily
 from .run_files import MetricsLog, remove_run_files, trim_metrics
+from .vggt_family import TRAIN_STATE, VGGTFamily
 
 log = logging.getLogger(__name__)
 
@@ -43,8 +44,14 @@ RUN_CONFIG = "config.json"
 METRIC_FIELDS = ("step", "lr", "train_loss", "eval_loss", "abs_rel", "delta1", "pts_err_m")
 #: Fields that do not change what a run computes: a resume may change them.
 RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset")
-#: The part of RUN that a run writes and ``reset`` deletes (tb/: TensorBoard event files).
-RUN_FILES = (CHECKPOINT, METRICS, RUN_CONFIG, "tb")
+#: The part of RUN that a run writes and ``reset`` deletes (tb/: TensorBoard event files; the
+#: training state beside a VGGT checkpoint).
+RUN_FILES = (CHECKPOINT, METRICS, RUN_CONFIG, "tb", TRAIN_STATE)
+
+
+def family_for(cfg: FinetuneConfig) -> ModelFamily:
+    """The family ``cfg.preset`` names: VGGT for ``vggt-*``, else the geometry transformer."""
+    return VGGTFamily(cfg) if model_family(cfg.preset) == "vggt" else GeometryFamily(cfg)
 
 
 def lr_at(step: int, cfg: FinetuneConfig) -> float:
@@ -64,23 +71,6 @@ def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, 
             continue
         (no_decay if p.ndim <= 1 or name.endswith(".bias") else decay).append(p)
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
-
-
-def depth_metrics(pred_depth: torch.Tensor, gt_depth: torch.Tensor, valid: torch.Tensor) -> tuple[float, float, int]:
-    """Sums of AbsRel and δ<1.25 over images after per-image median scaling, and image count.
-    pred_depth, gt_depth: (B, H, W); valid: (B, H, W) bool."""
-    abs_rel = delta = 0.0
-    n = 0
-    for p, g, v in zip(pred_depth, gt_depth, valid, strict=True):
-        v = v & (g > 0) & torch.isfinite(p) & (p > 0)
-        if int(v.sum()) < 10:
-            continue
-        p, g = p[v].double(), g[v].double()
-        p = p * (g.median() / p.median())
-        abs_rel += float(((p - g).abs() / g).mean())
-        delta += float((torch.maximum(p / g, g / p) < 1.25).double().mean())
-        n += 1
-    return abs_rel, delta, n
 
 
 class _Batches:
@@ -131,41 +121,52 @@ def _to_device(view: dict[str, Any], device: torch.device) -> dict[str, Any]:
     return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in view.items()}
 
 
-def _build_model(cfg: FinetuneConfig):
-    if cfg.init:
-        loaded = load_checkpoint(cfg.init)
-        model = loaded.model
-        if not isinstance(model, GeometryTransformer):
-            raise CheckpointError(
-                cfg.init,
-                f"holds a {type(model).__name__} model; finetune trains the DUSt3R/MASt3R geometry transformer",
-            )
-        if loaded.missing_keys:
-            log.warning(
-                "%s: %d missing keys (initialised randomly), e.g. %s",
-                cfg.init,
-                len(loaded.missing_keys),
-                loaded.missing_keys[:3],
-            )
-        if cfg.freeze != "none":
-            model._apply_freeze(cfg.freeze)
-        return model
-    return build(cfg.preset, freeze=cfg.freeze)
+def _held_out_specs(cfg: FinetuneConfig) -> list[tuple[str, str]]:
+    """(dataset, split) of each --data that has a held-out split: its val shards, else its test
+    shards. A dataset with neither (pseudo-labels are all train) is trained on, not evaluated."""
+    from ..data import resolve_source
+
+    held = []
+    for spec in cfg.data:
+        for split in ("val", "test"):
+            try:
+                if resolve_source(spec, split)[1]:
+                    held.append((spec, split))
+                    break
+            except DatasetError:
+                continue
+    return held
 
 
 def _make_datasets(cfg: FinetuneConfig):
     specs: Sequence[str] | list[Sequence[str]] = cfg.data if len(cfg.data) > 1 else cfg.data[0]
-    train = StereoPairs(specs, split="train", resolution=cfg.resolution, weights=cfg.weights, seed=cfg.seed)
-    try:
-        held = StereoPairs(specs, split="val", resolution=cfg.resolution, seed=cfg.seed)
-    except DatasetError:
-        held = StereoPairs(specs, split="test", resolution=cfg.resolution, seed=cfg.seed)
-    return train, held
+    size = cfg.training_size()
+    train = StereoPairs(specs, split="train", resolution=size, weights=cfg.weights, seed=cfg.seed)
+    held = _held_out_specs(cfg)
+    splits = {split for _, split in held}
+    if not held:
+        raise DatasetError(cfg.data[0], "no val or test shards in any --data to evaluate on")
+    if len(splits) == 1:
+        return train, StereoPairs([d for d, _ in held], split=splits.pop(), resolution=size, seed=cfg.seed)
+    # Some datasets hold val, others only test: one held-out set per split, read in turn.
+    from torch.utils.data import ConcatDataset
+
+    parts = [
+        StereoPairs([d for d, sp in held if sp == split], split=split, resolution=size, seed=cfg.seed)
+        for split in ("val", "test")
+    ]
+    return train, ConcatDataset(parts)
 
 
 @torch.no_grad()
 def evaluate(
-    model, dataset, criterion, device: torch.device, batch_size: int, max_batches: int, autocast: dict[str, Any]
+    model,
+    dataset,
+    family: ModelFamily,
+    device: torch.device,
+    batch_size: int,
+    max_batches: int,
+    autocast: dict[str, Any],
 ) -> dict[str, float]:
     """Held-out loss, AbsRel and δ<1.25 of view-1 depth (median scaled), and the metric point-map
     error (mean L2 distance over valid pixels of both views, metres)."""
@@ -178,17 +179,10 @@ def evaluate(
     for i, (v1, v2) in enumerate(loader):
         if i >= max_batches:
             break
-        v1, v2 = _to_device(v1, device), _to_device(v2, device)
-        with torch.autocast(**autocast):
-            r1, r2 = model(v1, v2)
-        loss += float(criterion(v1, v2, r1, r2)[0])
-        n_batches += 1
-        a, d, n = depth_metrics(r1["pts3d"][..., 2].float(), v1["depthmap"].float(), v1["valid_mask"].bool())
-        abs_rel, delta, n_img = abs_rel + a, delta + d, n_img + n
-        for pred, gt in ((r1["pts3d"], v1), (r2["pts3d_in_other_view"], v2)):
-            m = gt["valid_mask"].bool()
-            err += float((pred.float() - gt["pts3d"].float()).norm(dim=-1)[m].sum())
-            n_px += int(m.sum())
+        sums = family.eval_batch(model, _to_device(v1, device), _to_device(v2, device), autocast)
+        loss, n_batches = loss + sums.loss, n_batches + 1
+        abs_rel, delta, n_img = abs_rel + sums.abs_rel, delta + sums.delta1, n_img + sums.images
+        err, n_px = err + sums.pts_err_m, n_px + sums.pixels
     model.train()
     return {
         "eval_loss": loss / max(n_batches, 1),
@@ -198,7 +192,7 @@ def evaluate(
     }
 
 
-def _save(path: Path, model, optimizer, step: int, batches: _Batches, cfg: FinetuneConfig) -> None:
+def _save(path: Path, family: ModelFamily, model, optimizer, step: int, batches: _Batches, cfg: FinetuneConfig) -> None:
     extra = {
         "optimizer": optimizer.state_dict(),
         "step": step,
@@ -206,7 +200,7 @@ def _save(path: Path, model, optimizer, step: int, batches: _Batches, cfg: Finet
         "torch_rng": torch.get_rng_state(),
         "surgical3d": {"finetune": json.dumps(cfg.stored())},
     }
-    save_checkpoint(model, path, extra=extra)
+    family.save(path, model, extra)
 
 
 def _first_line(err: BaseException) -> str:
@@ -214,27 +208,9 @@ def _first_line(err: BaseException) -> str:
     return text.splitlines()[0] if text else type(err).__name__
 
 
-def _read_resume(path: Path) -> dict[str, Any]:
-    """The training state of RUN/checkpoint-last.pth; CheckpointError if it holds none."""
+def _apply_resume(state: dict[str, Any], path: Path, family: ModelFamily, model, optimizer, batches: _Batches) -> int:
     try:
-        with torch.serialization.safe_globals([argparse.Namespace]):
-            state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # arbitrary bytes make the unpickler fail in arbitrary ways
-        reason = f"not a readable torch checkpoint ({type(err).__name__})"
-        raise CheckpointError(path, f"cannot resume from it: {reason}; use --reset to start again") from err
-    missing = [
-        k for k in ("model", "optimizer", "step", "data", "torch_rng") if not isinstance(state, dict) or k not in state
-    ]
-    if missing:
-        raise CheckpointError(
-            path, f"holds no training state (no {', '.join(missing)}); use --reset to start again or another --out"
-        )
-    return state
-
-
-def _apply_resume(state: dict[str, Any], path: Path, model, optimizer, batches: _Batches) -> int:
-    try:
-        model.load_state_dict(canonicalize_state_dict(state["model"]), strict=False)
+        family.load_model_state(model, state["model"])
         optimizer.load_state_dict(state["optimizer"])
         batches.load_state_dict(state["data"])
         torch.set_rng_state(state["torch_rng"])
@@ -293,6 +269,7 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     same checkpoint and metrics.csv as one that was not.
     """
     cfg.validate()
+    cfg = cfg.resolved()
     out = Path(cfg.out)
     if out.exists() and not out.is_dir():
         raise OptionError("--out", cfg.out, "exists and is not a directory")
@@ -302,10 +279,10 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     use_bf16 = cfg.amp == "bf16" or (cfg.amp == "auto" and device.type == "cuda")
     autocast: dict[str, Any] = {"device_type": device.type, "dtype": torch.bfloat16, "enabled": use_bf16}
     train_set, held_set = _make_datasets(cfg)
-    model = _build_model(cfg).to(device)
+    family = family_for(cfg)
+    model = family.build().to(device)
     model.train()
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
-    criterion = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
     batches = _Batches(train_set, cfg.batch_size, cfg.seed, cfg.num_workers)
     ckpt = out / CHECKPOINT
     state = None
@@ -314,7 +291,7 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
         if config.exists():
             check_resume(cfg, _read_config(config), config)
         if ckpt.exists():
-            state = _read_resume(ckpt)
+            state = family.read_resume(ckpt)
             stored = state.get("surgical3d", {}).get("finetune")
             if not config.exists() and isinstance(stored, str):  # a run of before config.json
                 check_resume(cfg, json.loads(stored), ckpt)
@@ -323,10 +300,11 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
         if cfg.reset:
             remove_run_files(out, RUN_FILES)
         # Half-written files of a killed run: checkpoint temporaries, atomic_write's.
-        for tmp in out.glob(f"{CHECKPOINT}.*.tmp"):
-            tmp.unlink(missing_ok=True)
+        for name in (CHECKPOINT, *family.run_files):
+            for tmp in out.glob(f"{name}.*.tmp"):
+                tmp.unlink(missing_ok=True)
         remove_stale_temporaries(out)
-        step = 0 if state is None else _apply_resume(state, ckpt, model, optimizer, batches)
+        step = 0 if state is None else _apply_resume(state, ckpt, family, model, optimizer, batches)
         del state
         if step:
             log.info("resuming %s at step %d", out, step)
@@ -336,9 +314,9 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
         try:
             result = _train(
                 cfg,
+                family,
                 model,
                 optimizer,
-                criterion,
                 batches,
                 held_set,
                 device,
@@ -355,30 +333,28 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     return result
 
 
-def _micro_batches(it: Iterator[Any], cfg: FinetuneConfig, criterion: ConfLoss, device: torch.device):
+def _micro_batches(it: Iterator[Any], cfg: FinetuneConfig, family: ModelFamily, device: torch.device):
     """The ``accum_steps`` batches of one optimizer step, on ``device``, each with the weights of
-    its two view terms: its share of the step's loss pixels, so that the accumulated gradient is
-    that of one batch of ``batch_size * accum_steps`` pairs (exactly 1.0 without accumulation)."""
+    its loss terms: its share of the step's pixels of that term, so that the accumulated gradient
+    is that of one batch of ``batch_size * accum_steps`` pairs (exactly 1.0 without accumulation)."""
     micro = []
     for _ in range(cfg.accum_steps):
         v1, v2 = next(it)
         micro.append((_to_device(v1, device), _to_device(v2, device)))
-    counts = []
-    for v1, v2 in micro:
-        m1, m2 = criterion.pixel_loss.reduction_masks(v1, v2)
-        counts.append((int(m1.sum()), int(m2.sum())))
-    total1, total2 = sum(c[0] for c in counts), sum(c[1] for c in counts)
-    weights = [(n1 / total1 if total1 else 0.0, n2 / total2 if total2 else 0.0) for n1, n2 in counts]
     if cfg.accum_steps == 1:
-        weights = [(1.0, 1.0)]
-    return [(v1, v2, w1, w2) for (v1, v2), (w1, w2) in zip(micro, weights, strict=True)]
+        v1, v2 = micro[0]
+        return [(v1, v2, None)]
+    counts = [family.term_counts(v1, v2) for v1, v2 in micro]
+    totals = [sum(c) for c in zip(*counts, strict=True)]
+    weights = [[n / t if t else 0.0 for n, t in zip(c, totals, strict=True)] for c in counts]
+    return [(v1, v2, w) for (v1, v2), w in zip(micro, weights, strict=True)]
 
 
 def _train(
     cfg: FinetuneConfig,
+    family: ModelFamily,
     model,
     optimizer,
-    criterion: ConfLoss,
     batches: _Batches,
     held_set,
     device: torch.device,
@@ -398,7 +374,7 @@ def _train(
     seen: list[list[str]] = []
     result: dict[str, Any] = {}
     if step == 0:
-        result["before"] = evaluate(model, held_set, criterion, device, cfg.batch_size, cfg.eval_batches, autocast)
+        result["before"] = evaluate(model, held_set, family, device, cfg.batch_size, cfg.eval_batches, autocast)
         metrics.append({"step": 0, **result["before"]})
     it = iter(batches)
     bar = tqdm(total=cfg.steps, initial=step, desc="finetune", unit="step", disable=not show_progress)
@@ -411,11 +387,10 @@ def _train(
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
         pairs: list[str] = []
-        for v1, v2, w1, w2 in _micro_batches(it, cfg, criterion, device):
-            with torch.autocast(**autocast):
-                r1, r2 = model(v1, v2)
-            c1, c2, _ = criterion.view_terms(v1, v2, r1, r2)
-            loss = c1 * w1 + c2 * w2
+        for v1, v2, weights in _micro_batches(it, cfg, family, device):
+            terms = family.loss_terms(model, v1, v2, autocast)
+            loss = sum(terms) if weights is None else sum(t * w for t, w in zip(terms, weights, strict=True))
+            assert isinstance(loss, torch.Tensor)
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"loss is {float(loss)} at step {step}")
             loss.backward()
@@ -427,7 +402,7 @@ def _train(
         seen.append(pairs)
         row: dict[str, Any] = {"step": step, "lr": lr, "train_loss": total}
         if step % cfg.eval_every == 0 or step == cfg.steps:
-            row.update(evaluate(model, held_set, criterion, device, cfg.batch_size, cfg.eval_batches, autocast))
+            row.update(evaluate(model, held_set, family, device, cfg.batch_size, cfg.eval_batches, autocast))
             result["after"] = {k: row[k] for k in ("eval_loss", "abs_rel", "delta1", "pts_err_m")}
         metrics.append(row)
         if tb is not None:
@@ -435,7 +410,7 @@ def _train(
                 if k != "step":
                     tb.add_scalar(k, v, step)
         if step % cfg.checkpoint_every == 0 or step == last:
-            _save(ckpt, model, optimizer, step, batches, cfg)
+            _save(ckpt, family, model, optimizer, step, batches, cfg)
         bar.set_postfix(loss=f"{total:.4f}", lr=f"{lr:.2e}")
         bar.update(1)
     bar.close()

@@ -180,7 +180,7 @@ DRIVER = r"""
 import csv, io, json, sys, time
 import torch
 torch.set_num_threads(1)
-from surgical3d.train import trainer
+from surgical3d.train import family, trainer
 
 cfg = trainer.FinetuneConfig(**json.loads(sys.argv[1]))
 stage, at = sys.argv[2], int(sys.argv[3])
@@ -189,7 +189,7 @@ def hold():
     print("HOLD", flush=True)
     time.sleep(600)
 
-real_save, real_append, real_torch_save = trainer.save_checkpoint, trainer.MetricsLog.append, torch.save
+real_save, real_append, real_torch_save = family.save_checkpoint, trainer.MetricsLog.append, torch.save
 
 def half_torch_save(obj, f, *args, **kwargs):  # the temporary gets half its bytes, then the kill
     buf = io.BytesIO()
@@ -220,7 +220,7 @@ def append(self, row):
     if here and stage == "after-metrics":
         hold()
 
-trainer.save_checkpoint, trainer.MetricsLog.append = save, append
+family.save_checkpoint, trainer.MetricsLog.append = save, append
 trainer.finetune(cfg, show_progress=False)
 """
 
