@@ -352,6 +352,22 @@ def _tiny() -> ModelConfig:
     )
 
 
+@register_preset("tiny-wide")
+def _tiny_wide() -> ModelConfig:
+    # The CPU finetuning recipe's model (recipes/finetune/tiny_cpu.toml): the tiny DPT heads (their
+    # full-resolution convolutions are most of a CPU step) behind a 3x wider, 2x deeper encoder
+    # and a wider decoder, which cost little at the few tokens of a 128x96 crop; 8-dim local
+    # descriptors, since the recipe trains no matching loss (24 would triple the MLP's output).
+    return _tiny().replace(
+        enc_embed_dim=192,
+        enc_depth=4,
+        enc_num_heads=4,
+        dec_embed_dim=128,
+        dec_num_heads=4,
+        output_mode="pts3d+desc8",
+    )
+
+
 # --------------------------------------------------------------------------------------------
 # The official constructor string
 

@@ -31,7 +31,9 @@ from ..dataset import LOCK_FILE, DirLock, atomic_write, remove_stale_temporaries
 from ..errors import CheckpointError, DatasetError, OptionError
 from ..model import GeometryTransformer, build, load_checkpoint, save_checkpoint
 from ..model.checkpoint import canonicalize_state_dict
+from .augment import augment_pair
 from .config import FinetuneConfig
+from .depth_term import WithDepthTerm
 from .losses import ConfLoss, Regr3D, l21
 from .run_files import MetricsLog, remove_run_files, trim_metrics
 
@@ -42,7 +44,9 @@ METRICS = "metrics.csv"
 RUN_CONFIG = "config.json"
 METRIC_FIELDS = ("step", "lr", "train_loss", "eval_loss", "abs_rel", "delta1", "pts_err_m")
 #: Fields that do not change what a run computes: a resume may change them.
-RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset")
+RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset", "threads")
+#: Stream tag of the augmentation draws (default_rng([seed, _AUGMENT, step, micro-batch])).
+_AUGMENT = 0xA06
 #: The part of RUN that a run writes and ``reset`` deletes (tb/: TensorBoard event files).
 RUN_FILES = (CHECKPOINT, METRICS, RUN_CONFIG, "tb")
 
@@ -155,7 +159,9 @@ def _build_model(cfg: FinetuneConfig):
 
 def _make_datasets(cfg: FinetuneConfig):
     specs: Sequence[str] | list[Sequence[str]] = cfg.data if len(cfg.data) > 1 else cfg.data[0]
-    train = StereoPairs(specs, split="train", resolution=cfg.resolution, weights=cfg.weights, seed=cfg.seed)
+    train = StereoPairs(
+        specs, split="train", resolution=cfg.resolution, weights=cfg.weights, seed=cfg.seed, crop=cfg.crop
+    )
     try:
         held = StereoPairs(specs, split="val", resolution=cfg.resolution, seed=cfg.seed)
     except DatasetError:
@@ -297,6 +303,8 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     if out.exists() and not out.is_dir():
         raise OptionError("--out", cfg.out, "exists and is not a directory")
     device = _device(cfg)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     use_bf16 = cfg.amp == "bf16" or (cfg.amp == "auto" and device.type == "cuda")
@@ -305,7 +313,8 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     model = _build_model(cfg).to(device)
     model.train()
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
-    criterion = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
+    conf_loss = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
+    criterion = WithDepthTerm(conf_loss, cfg.depth_weight) if cfg.depth_weight else conf_loss
     batches = _Batches(train_set, cfg.batch_size, cfg.seed, cfg.num_workers)
     ckpt = out / CHECKPOINT
     state = None
@@ -355,7 +364,7 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     return result
 
 
-def _micro_batches(it: Iterator[Any], cfg: FinetuneConfig, criterion: ConfLoss, device: torch.device):
+def _micro_batches(it: Iterator[Any], cfg: FinetuneConfig, criterion: ConfLoss | WithDepthTerm, device: torch.device):
     """The ``accum_steps`` batches of one optimizer step, on ``device``, each with the weights of
     its two view terms: its share of the step's loss pixels, so that the accumulated gradient is
     that of one batch of ``batch_size * accum_steps`` pairs (exactly 1.0 without accumulation)."""
@@ -378,7 +387,7 @@ def _train(
     cfg: FinetuneConfig,
     model,
     optimizer,
-    criterion: ConfLoss,
+    criterion: ConfLoss | WithDepthTerm,
     batches: _Batches,
     held_set,
     device: torch.device,
@@ -394,6 +403,7 @@ def _train(
     out = Path(cfg.out)
     ckpt = out / CHECKPOINT
     tb = _tensorboard(out)
+    augment = cfg.augment_options()
     history: list[float] = []
     seen: list[list[str]] = []
     result: dict[str, Any] = {}
@@ -411,7 +421,10 @@ def _train(
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
         pairs: list[str] = []
-        for v1, v2, w1, w2 in _micro_batches(it, cfg, criterion, device):
+        for micro, (v1, v2, w1, w2) in enumerate(_micro_batches(it, cfg, criterion, device)):
+            if augment.enabled:  # seeded by (seed, step, micro-batch): a resume draws the same
+                rng = np.random.default_rng([cfg.seed, _AUGMENT, step, micro])
+                v1["img"], v2["img"] = augment_pair(v1["img"], v2["img"], augment, rng)
             with torch.autocast(**autocast):
                 r1, r2 = model(v1, v2)
             c1, c2, _ = criterion.view_terms(v1, v2, r1, r2)
