@@ -20,6 +20,7 @@ from ..errors import CheckpointError
 from ..model import GeometryTransformer, build, load_checkpoint, save_checkpoint
 from ..model.checkpoint import canonicalize_state_dict
 from .config import FinetuneConfig
+from .depth_term import WithDepthTerm
 from .losses import ConfLoss, Regr3D, l21
 
 log = logging.getLogger(__name__)
@@ -121,12 +122,16 @@ class ModelFamily:
 
 
 class GeometryFamily(ModelFamily):
-    """The MASt3R-style geometry transformer: ConfLoss(Regr3D(L21, norm_mode)), checkpoints in
+    """The MASt3R-style geometry transformer: ConfLoss(Regr3D(L21, norm_mode)) (plus
+    ``depth_weight`` times the log-depth shape term of :mod:`.depth_term`), checkpoints in
     the official MASt3R ``.pth`` layout with the optimizer state in the same file."""
 
     def __init__(self, cfg: FinetuneConfig):
         super().__init__(cfg)
-        self.criterion = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
+        conf_loss = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
+        self.criterion: ConfLoss | WithDepthTerm = (
+            WithDepthTerm(conf_loss, cfg.depth_weight) if cfg.depth_weight else conf_loss
+        )
 
     def build(self) -> torch.nn.Module:
         cfg = self.cfg

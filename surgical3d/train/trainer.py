@@ -31,6 +31,7 @@ import torch
 from ..data import StereoPairs
 from ..dataset import LOCK_FILE, DirLock, atomic_write, remove_stale_temporaries
 from ..errors import CheckpointError, DatasetError, OptionError
+from .augment import augment_pair
 from .config import FinetuneConfig, model_family
 from .family import GeometryFamily, ModelFamily
 from .run_files import MetricsLog, remove_run_files, trim_metrics
@@ -43,7 +44,9 @@ METRICS = "metrics.csv"
 RUN_CONFIG = "config.json"
 METRIC_FIELDS = ("step", "lr", "train_loss", "eval_loss", "abs_rel", "delta1", "pts_err_m")
 #: Fields that do not change what a run computes: a resume may change them.
-RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset")
+RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset", "threads")
+#: Stream tag of the augmentation draws (default_rng([seed, _AUGMENT, step, micro-batch])).
+_AUGMENT = 0xA06
 #: The part of RUN that a run writes and ``reset`` deletes (tb/: TensorBoard event files; the
 #: training state beside a VGGT checkpoint).
 RUN_FILES = (CHECKPOINT, METRICS, RUN_CONFIG, "tb", TRAIN_STATE)
@@ -141,7 +144,7 @@ def _held_out_specs(cfg: FinetuneConfig) -> list[tuple[str, str]]:
 def _make_datasets(cfg: FinetuneConfig):
     specs: Sequence[str] | list[Sequence[str]] = cfg.data if len(cfg.data) > 1 else cfg.data[0]
     size = cfg.training_size()
-    train = StereoPairs(specs, split="train", resolution=size, weights=cfg.weights, seed=cfg.seed)
+    train = StereoPairs(specs, split="train", resolution=size, weights=cfg.weights, seed=cfg.seed, crop=cfg.crop)
     held = _held_out_specs(cfg)
     splits = {split for _, split in held}
     if not held:
@@ -274,6 +277,8 @@ def finetune(cfg: FinetuneConfig, *, show_progress: bool = True, stop_at: int | 
     if out.exists() and not out.is_dir():
         raise OptionError("--out", cfg.out, "exists and is not a directory")
     device = _device(cfg)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     random.seed(cfg.seed)
     use_bf16 = cfg.amp == "bf16" or (cfg.amp == "auto" and device.type == "cuda")
@@ -370,6 +375,7 @@ def _train(
     out = Path(cfg.out)
     ckpt = out / CHECKPOINT
     tb = _tensorboard(out)
+    augment = cfg.augment_options()
     history: list[float] = []
     seen: list[list[str]] = []
     result: dict[str, Any] = {}
@@ -387,7 +393,10 @@ def _train(
         optimizer.zero_grad(set_to_none=True)
         total = 0.0
         pairs: list[str] = []
-        for v1, v2, weights in _micro_batches(it, cfg, family, device):
+        for micro, (v1, v2, weights) in enumerate(_micro_batches(it, cfg, family, device)):
+            if augment.enabled:  # seeded by (seed, step, micro-batch): a resume draws the same
+                rng = np.random.default_rng([cfg.seed, _AUGMENT, step, micro])
+                v1["img"], v2["img"] = augment_pair(v1["img"], v2["img"], augment, rng)
             terms = family.loss_terms(model, v1, v2, autocast)
             loss = sum(terms) if weights is None else sum(t * w for t, w in zip(terms, weights, strict=True))
             assert isinstance(loss, torch.Tensor)
