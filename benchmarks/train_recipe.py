@@ -87,6 +87,9 @@ def _ratio(summary: dict, predictor: str = "model") -> tuple[float, float]:
 
 
 def _spread(values: list[float]) -> str:
+    values = [v for v in values if v == v]  # --eval-only runs have no minutes (NaN)
+    if not values:
+        return "n/a"
     mean = statistics.fmean(values)
     sd = statistics.stdev(values) if len(values) > 1 else 0.0
     return f"{mean:.3f} ± {sd:.3f}"

@@ -462,7 +462,7 @@ def test_unknown_preset_lists_known_names() -> None:
     with pytest.raises(ModelConfigError) as info:
         build("vitl")
     assert str(info.value) == (
-        "model.preset = 'vitl': unknown model preset; known: dust3r-vitl-512-dpt, mast3r-vitl-512, tiny"
+        "model.preset = 'vitl': unknown model preset; known: dust3r-vitl-512-dpt, mast3r-vitl-512, tiny, tiny-wide"
     )
     assert isinstance(info.value, Surgical3DError)
 

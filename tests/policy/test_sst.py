@@ -119,7 +119,7 @@ BAD_CONFIGS = [
     ({"ensemble_order": "newest"}, "ensemble_order = 'newest': unknown order; known: oldest_first, newest_first"),
     (
         {"geometry_preset": "vit-h"},
-        "geometry_preset = 'vit-h': unknown geometry preset; known: dust3r-vitl-512-dpt, mast3r-vitl-512, tiny",
+        "geometry_preset = 'vit-h': unknown geometry preset; known: dust3r-vitl-512-dpt, mast3r-vitl-512, tiny, tiny-wide",
     ),
     ({"not_in_paper": ("d_modle",)}, "not_in_paper = ('d_modle',): names no policy field: d_modle"),
     (

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from surgical3d.recipe import load_config
 from surgical3d.train import FinetuneConfig
 from surgical3d.train.trainer import finetune
@@ -33,6 +35,7 @@ def test_the_recipe_is_valid_and_uses_what_it_was_tuned_with():
     assert cfg.augment_options().enabled
 
 
+@pytest.mark.slow
 def test_the_recipe_at_toy_size_runs_and_improves(quickstart, tmp_path):
     res = finetune(_recipe(quickstart, tmp_path / "run", "steps=20", "warmup_steps=3"), show_progress=False)
     before, after = res["before"], res["after"]
