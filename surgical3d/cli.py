@@ -330,10 +330,9 @@ def finetune(
     with _user_errors():
         cfg = load_finetune_config(config, list(set_ or []), values)
         res = run_finetune(cfg, show_progress=not _STATE["quiet"])
-    after = res.get("after", {})
-    typer.echo(
-        f"{cfg.out}: {cfg.steps} steps; held-out " + ", ".join(f"{k} {v:.4g}" for k, v in after.items()), err=True
-    )
+    after = res.get("after")
+    held = ", ".join(f"{k} {v:.4g}" for k, v in after.items()) if after else "none (no val or test shards)"
+    typer.echo(f"{cfg.out}: {cfg.steps} steps; held-out {held}", err=True)
 
 
 @app.command()

@@ -7,7 +7,9 @@ biases), linear warm-up then cosine decay per step, gradient accumulation, bf16 
 CUDA (the DPT heads always run in fp32), optional encoder (or VGGT aggregator) freezing, a
 checkpoint every N steps in the family's official layout plus the optimizer state (resume
 continues the same trajectory),
-held-out evaluation (AbsRel and δ<1.25 after per-image median scaling, metric point-map error),
+held-out evaluation on the val (else test) shards of the --data that have them (AbsRel and
+δ<1.25 after per-image median scaling, metric point-map error; none, with a warning, when no
+--data has any: pseudo-labels alone),
 metrics to CSV (and TensorBoard when installed) and a progress bar.
 
 A rerun into the same RUN resumes, after checking that RUN/config.json holds the same options
@@ -147,8 +149,9 @@ def _make_datasets(cfg: FinetuneConfig):
     train = StereoPairs(specs, split="train", resolution=size, weights=cfg.weights, seed=cfg.seed, crop=cfg.crop)
     held = _held_out_specs(cfg)
     splits = {split for _, split in held}
-    if not held:
-        raise DatasetError(cfg.data[0], "no val or test shards in any --data to evaluate on")
+    if not held:  # e.g. pseudo-labels only (all train): train, evaluate nothing, say so
+        log.warning("no val or test shards in any --data: the run has no held-out evaluation")
+        return train, None
     if len(splits) == 1:
         return train, StereoPairs([d for d, _ in held], split=splits.pop(), resolution=size, seed=cfg.seed)
     # Some datasets hold val, others only test: one held-out set per split, read in turn.
@@ -379,7 +382,7 @@ def _train(
     history: list[float] = []
     seen: list[list[str]] = []
     result: dict[str, Any] = {}
-    if step == 0:
+    if step == 0 and held_set is not None:
         result["before"] = evaluate(model, held_set, family, device, cfg.batch_size, cfg.eval_batches, autocast)
         metrics.append({"step": 0, **result["before"]})
     it = iter(batches)
@@ -410,7 +413,7 @@ def _train(
         history.append(total)
         seen.append(pairs)
         row: dict[str, Any] = {"step": step, "lr": lr, "train_loss": total}
-        if step % cfg.eval_every == 0 or step == cfg.steps:
+        if held_set is not None and (step % cfg.eval_every == 0 or step == cfg.steps):
             row.update(evaluate(model, held_set, family, device, cfg.batch_size, cfg.eval_batches, autocast))
             result["after"] = {k: row[k] for k in ("eval_loss", "abs_rel", "delta1", "pts_err_m")}
         metrics.append(row)

@@ -243,3 +243,28 @@ def test_amp_on_cpu_auto_is_off_and_bf16_runs(quickstart, tmp_path):
     assert auto == none  # no autocast on CPU: bit for bit the fp32 run
     assert all(math.isfinite(x) for x in bf16)
     assert bf16 != none and bf16 == pytest.approx(none, rel=0.05)  # bf16 autocast did run
+
+
+def test_training_data_without_held_out_shards_trains_and_says_it_evaluates_nothing(tmp_path, caplog):
+    """Pseudo-labels are all train rows: a run on them alone (the paper's "pseudo only") trains,
+    logs that nothing is held out, and writes no held-out figures."""
+    import logging
+
+    train_only = tmp_path / "train_only"
+    sets = ["render.width=64", "render.height=48", "render.num_samples=4", "render.splits={ train = 1.0 }"]
+    res = cli(
+        "-q", "render", "--recipe", str(QUICKSTART), "--out", str(train_only), *(a for s in sets for a in ("--set", s))
+    )
+    assert res.returncode == 0, res.stderr
+    cfg = FinetuneConfig(
+        data=[str(train_only)], out=str(tmp_path / "run"), steps=3, batch_size=2, eval_every=1, checkpoint_every=3
+    )
+    with caplog.at_level(logging.WARNING, logger="surgical3d.train.trainer"):
+        res = finetune(cfg, show_progress=False)
+    assert "before" not in res and "after" not in res
+    assert "no val or test shards in any --data: the run has no held-out evaluation" in caplog.text
+    with (tmp_path / "run" / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [r["step"] for r in rows] == ["1", "2", "3"]
+    assert all(r["abs_rel"] == "" and r["train_loss"] != "" for r in rows)
+    assert (tmp_path / "run" / "checkpoint-last.pth").is_file()
