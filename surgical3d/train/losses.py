@@ -321,6 +321,7 @@ class ConfLoss:
         if alpha < 0:
             raise ValueError(f"alpha must be >= 0, got {alpha}")
         self.pixel_loss, self.alpha = pixel_loss, alpha
+        self._said_empty_view = False  # the empty-view warning is said once per loss
 
     def __call__(
         self,
@@ -344,7 +345,11 @@ class ConfLoss:
         :meth:`Regr3D.reduction_masks` pixels) and the details; the loss is their sum."""
         px = self.pixel_loss.pixel_losses(gt1, gt2, pred1, pred2)
         if not bool(px.mask1.any()) or not bool(px.mask2.any()):
-            logger.warning("a view of this batch has no valid pixel: its loss term is 0")
+            # Pseudo-label rows hold no right-eye depth, so a batch of them has an empty view 2
+            # every step: say it once, then at debug level.
+            level = logging.DEBUG if self._said_empty_view else logging.WARNING
+            logger.log(level, "a view of this batch has no valid pixel: its loss term is 0 (said once per run)")
+            self._said_empty_view = True
         c1 = confidence_weighted(px.loss1, pred1["conf"], px.mask1, self.alpha)
         c2 = confidence_weighted(px.loss2, pred2["conf"], px.mask2, self.alpha)
         details = {

@@ -231,6 +231,21 @@ def test_empty_view_gives_zero_with_a_graph() -> None:
     loss.backward()
 
 
+def test_an_empty_view_is_said_once_per_loss(caplog) -> None:
+    """Pseudo-label batches have no right-eye depth at every step: one warning, not one a step."""
+    import logging
+
+    d = make_pair()
+    d["valid2"][:] = False
+    gt1, gt2, p1, p2 = as_dicts(d)
+    criterion = ConfLoss(Regr3D(l21), alpha=ALPHA)
+    with caplog.at_level(logging.DEBUG, logger="surgical3d.train.losses"):
+        for _ in range(3):
+            criterion(gt1, gt2, p1, p2)
+    levels = [r.levelno for r in caplog.records if "has no valid pixel" in r.getMessage()]
+    assert levels == [logging.WARNING, logging.DEBUG, logging.DEBUG]
+
+
 def test_unknown_norm_mode() -> None:
     with pytest.raises(ValueError, match=r"unknown norm_mode 'median_dis'; known: "):
         Regr3D(l21, norm_mode="median_dis")
