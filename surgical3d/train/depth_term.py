@@ -40,15 +40,15 @@ def log_depth_shape_error(pred_z: Tensor, gt_z: Tensor, mask: Tensor) -> Tensor:
     return torch.stack(terms).mean()
 
 
-class WithDepthTerm:
-    """``ConfLoss`` plus ``weight`` times the log-depth shape error of each view; the trainer's
-    criterion interface (``pixel_loss``, ``view_terms``, call)."""
+class WithDepthTerm(ConfLoss):
+    """``ConfLoss`` plus ``weight`` times the log-depth shape error of each view; built from the
+    ConfLoss it extends (its pixel loss and alpha), called as ConfLoss is."""
 
     def __init__(self, conf_loss: ConfLoss, weight: float):
         if weight < 0:
             raise ValueError(f"weight must be >= 0, got {weight}")
-        self.conf_loss, self.weight = conf_loss, float(weight)
-        self.pixel_loss = conf_loss.pixel_loss
+        super().__init__(conf_loss.pixel_loss, conf_loss.alpha)
+        self.weight = float(weight)
 
     def view_terms(
         self,
@@ -58,7 +58,7 @@ class WithDepthTerm:
         pred2: Mapping[str, Tensor],
     ) -> tuple[Tensor, Tensor, dict[str, Tensor]]:
         """ConfLoss's two view terms, each plus ``weight`` times that view's depth term."""
-        c1, c2, details = self.conf_loss.view_terms(gt1, gt2, pred1, pred2)
+        c1, c2, details = super().view_terms(gt1, gt2, pred1, pred2)
         if not self.weight:
             return c1, c2, details
         m1, m2 = self.pixel_loss.reduction_masks(gt1, gt2)
@@ -68,14 +68,3 @@ class WithDepthTerm:
         )
         details = {**details, "depth_term_1": d1.detach(), "depth_term_2": d2.detach()}
         return c1 + self.weight * d1, c2 + self.weight * d2, details
-
-    def __call__(
-        self,
-        gt1: Mapping[str, Any],
-        gt2: Mapping[str, Any],
-        pred1: Mapping[str, Tensor],
-        pred2: Mapping[str, Tensor],
-    ) -> tuple[Tensor, dict[str, Tensor]]:
-        """Scalar loss and details for a batch of pairs."""
-        c1, c2, details = self.view_terms(gt1, gt2, pred1, pred2)
-        return c1 + c2, details

@@ -129,9 +129,7 @@ class GeometryFamily(ModelFamily):
     def __init__(self, cfg: FinetuneConfig):
         super().__init__(cfg)
         conf_loss = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
-        self.criterion: ConfLoss | WithDepthTerm = (
-            WithDepthTerm(conf_loss, cfg.depth_weight) if cfg.depth_weight else conf_loss
-        )
+        self.criterion = WithDepthTerm(conf_loss, cfg.depth_weight) if cfg.depth_weight else conf_loss
 
     def build(self) -> torch.nn.Module:
         cfg = self.cfg
