@@ -220,8 +220,7 @@ def label_frame(
     lab = labeler.label(left, right, rect.K_left, rect.K_right, rect.baseline_m)
     if lab.depth_m.shape != left.shape[:2] or lab.confidence.shape != left.shape[:2]:
         raise ValueError(f"labeler {labeler.name} returned {lab.depth_m.shape} depth for a {left.shape} image")
-    exclude = exclusion_mask(left, opts.masks) if opts.masks else np.zeros(left.shape[:2], bool)
-    exclude |= (left == 0).all(-1)  # outside the rectified image
+    exclude = exclusion_mask(left, opts.masks, outside=True)
     keep, thr = filter_label(lab.depth_m, lab.confidence, exclude, opts)
     return lab, keep, thr, exclude
 

@@ -1,21 +1,31 @@
 """``sgbm``: OpenCV semi-global matching with a left-right consistency check (no weights).
 
 Both passes run on grey images: the left one and the mirrored pair (the right view's disparity).
-A left pixel whose match both passes found gets ``c_lr = 1 / (1 + (Δ / τ)²)``, Δ the left-right
-disagreement in pixels and τ ``lr_tolerance_px`` (Δ = τ gives 0.5). A pixel that only one pass
-can see gets ``c_lr = unchecked_confidence``: OpenCV leaves the left ``minDisparity +
-numDisparities`` columns of each pass without a disparity, so a left pixel near the left edge
-takes the right pass's disparity forward-warped to it (the nearer surface wins), and a left
-pixel whose match lies in the right pass's blind band keeps its unchecked left disparity.
+A left pixel whose match both passes found is *checked*: Δ is the left-right disagreement in
+pixels and ``c_lr = 1 / (1 + (Δ / τ)²)``, τ ``lr_tolerance_px`` (Δ = τ gives 0.5). A pixel that
+only one pass can see gets ``c_lr = unchecked_confidence``: OpenCV leaves the left
+``minDisparity + numDisparities`` columns of each pass without a disparity, so a left pixel in
+that band (or one SGBM's filters rejected) takes the right pass's disparity forward-warped to it
+(the nearer surface wins), and a left pixel whose match lies in the right pass's blind band keeps
+its unchecked left disparity.
 Measured on real Middlebury pairs, with SGBM's own uniqueness and speckle filters, these pixels
-are as accurate as the checked ones; without them a search range of a third of the image width
-leaves a third of the pixels to the check.
+are nearly as accurate as the checked ones; without them a search range of a third of the image
+width leaves a third of the pixels to the check.
 
-Confidence = ``c_lr · density / (1 + σ / smooth_scale_px)``: σ is the standard deviation of the
-matched disparities in a ``smooth_window``² window and density the matched fraction of it, so
-disparity edges, noise and isolated matches rank below smooth, densely matched surfaces (a
-cheap stand-in for the matching cost, which OpenCV does not expose). Pixels no pass matched
-have confidence 0. Depth is ``fx · baseline_m / (d - doffs)``.
+Confidence ranks the expected *relative depth* error, which is what depth metrics (AbsRel) and
+the pseudo-label filter care about: depth ∝ 1 / disparity, so a disparity error ε costs ε / d of
+the depth. ε is estimated per pixel as ``sqrt(σ² + q² + Δ²)``: σ the standard deviation of the
+matched disparities in a ``smooth_window``² window (disparity edges, noise), q
+``subpixel_px`` (SGBM's sub-pixel floor) and Δ the left-right disagreement (0 unchecked), and
+
+    confidence = c_lr · density / (1 + ε / (d · relative_error))
+
+with density the matched fraction of the window and d the disparity: a checked pixel on a smooth,
+densely matched surface has confidence 0.5 where its expected relative error is
+``relative_error`` (6 %). Ranking by ε alone (in pixels) put far surfaces, whose few pixels of
+disparity make every 1/16-px step a percent of depth, above near ones: on a rendered pair the
+area under its sparsification curve was twice the bare check's (``benchmarks/sparsification.py``).
+Pixels no pass matched have confidence 0. Depth is ``fx · baseline_m / (d - doffs)``.
 
 The search covers ``min_depth_m``..``max_depth_m`` but never more than half the image width
 (``minDisparity + numDisparities <= W / 2``): wider, the two passes' blind bands would meet.
@@ -39,30 +49,50 @@ def _forward_warp(dr: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Right-view disparities (H, W) moved to the left view (x_left = x_right + d); where two
     land on one pixel the larger (nearer) wins; -inf where none lands."""
     H, W = dr.shape
-    ys, xs = np.nonzero(valid)
-    d = dr[ys, xs]
-    xl = np.rint(xs + d).astype(np.intp)
-    inside = (xl >= 0) & (xl < W)
-    out = np.full(H * W, -np.inf, np.float32)
-    np.maximum.at(out, ys[inside] * W + xl[inside], d[inside])
-    return out.reshape(H, W)
+    target = np.arange(W, dtype=np.float32)[None, :] + dr
+    np.rint(target, out=target)
+    ok = valid & (target >= 0) & (target < W)
+    flat = target.astype(np.int32)
+    flat += np.arange(0, H * W, W, dtype=np.int32)[:, None]
+    flat[~ok] = H * W  # a spare last element takes the pixels that land nowhere
+    out = np.full(H * W + 1, -np.inf, np.float32)
+    np.maximum.at(out, flat.ravel(), dr.ravel())
+    return out[:-1].reshape(H, W)
+
+
+def _median_on_grid(values: np.ndarray, where: np.ndarray, step: float) -> float | None:
+    """``np.median(values[where])`` for values >= 0 on a grid of ``step`` (exact; a histogram
+    instead of a sort)."""
+    k = (values * (1.0 / step) + 0.5).astype(np.int32)
+    top = int(k.max(initial=0)) + 1
+    k[~where] = top
+    counts = np.bincount(k.ravel(), minlength=top + 1)[:top]
+    n = int(counts.sum())
+    if n == 0:
+        return None
+    cum = np.cumsum(counts)
+    lo = int(np.searchsorted(cum, (n - 1) // 2, side="right"))
+    hi = int(np.searchsorted(cum, n // 2, side="right"))
+    return (lo + hi) * step / 2
 
 
 def _smoothness(disp: np.ndarray, matched: np.ndarray, win: int) -> tuple[np.ndarray, np.ndarray]:
-    """(σ, density): the std of the matched disparities in each ``win``² window and the
+    """(σ², density): the variance of the matched disparities in each ``win``² window and the
     matched fraction of it, (H, W) float32 each."""
     import cv2
 
     m = matched.astype(np.float32)
-    d = np.where(matched, disp, 0).astype(np.float32)
+    d = disp * m
     k = (win, win)
-    n = cv2.boxFilter(m, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n: np.ndarray = cv2.boxFilter(m, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT).astype(np.float32)
     s = cv2.boxFilter(d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     s2 = cv2.boxFilter(d * d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     n1 = np.maximum(n, 1.0)
     mu = s / n1
-    sigma = np.sqrt(np.maximum(s2 / n1 - mu * mu, 0.0))
-    return sigma, n / float(win * win)
+    var = s2 / n1 - mu * mu
+    np.maximum(var, 0.0, out=var)
+    n *= 1.0 / float(win * win)
+    return var, n
 
 
 @register("sgbm")
@@ -74,7 +104,9 @@ class SGBMLabeler(Labeler):
     matches the mirrored pair at full resolution for the consistency check, 'half' at half
     resolution (about 1/8 of the time, coarser check); ``lr_tolerance_px`` is τ;
     ``unchecked_confidence`` the ``c_lr`` of pixels only one pass sees (0: drop them);
-    ``smooth_window`` and ``smooth_scale_px`` shape the smoothness term (module doc)."""
+    ``smooth_window`` is the window of σ and density, ``subpixel_px`` the disparity error floor
+    q and ``relative_error`` the relative depth error at which a clean pixel's confidence is
+    0.5 (module doc)."""
 
     def __init__(
         self,
@@ -90,9 +122,10 @@ class SGBMLabeler(Labeler):
         speckle_range_px: int = 2,
         right_pass: str = "full",
         lr_tolerance_px: float = 1.0,
-        unchecked_confidence: float = 0.8,
+        unchecked_confidence: float = 0.6,
         smooth_window: int = 5,
-        smooth_scale_px: float = 0.5,
+        subpixel_px: float = 0.05,
+        relative_error: float = 0.06,
     ):
         if not 0 < min_depth_m < max_depth_m:
             raise OptionError("--depth-range-m", [min_depth_m, max_depth_m], "needs 0 < min < max")
@@ -112,8 +145,10 @@ class SGBMLabeler(Labeler):
             raise OptionError("sgbm.unchecked_confidence", unchecked_confidence, "must be in [0, 1]")
         if smooth_window < 3 or smooth_window % 2 == 0:
             raise OptionError("sgbm.smooth_window", smooth_window, "must be odd and >= 3")
-        if not smooth_scale_px > 0:
-            raise OptionError("sgbm.smooth_scale_px", smooth_scale_px, "must be > 0")
+        if not subpixel_px >= 0:
+            raise OptionError("sgbm.subpixel_px", subpixel_px, "must be >= 0")
+        if not relative_error > 0:
+            raise OptionError("sgbm.relative_error", relative_error, "must be > 0")
         self.opts: dict[str, Any] = {
             "min_depth_m": min_depth_m,
             "max_depth_m": max_depth_m,
@@ -128,9 +163,11 @@ class SGBMLabeler(Labeler):
             "lr_tolerance_px": lr_tolerance_px,
             "unchecked_confidence": unchecked_confidence,
             "smooth_window": smooth_window,
-            "smooth_scale_px": smooth_scale_px,
+            "subpixel_px": subpixel_px,
+            "relative_error": relative_error,
         }
         self._matchers: dict[tuple[int, int], Any] = {}
+        self._rows: dict[tuple[int, int], np.ndarray] = {}  # remap's row coordinates per image size
 
     def params(self) -> dict[str, Any]:
         """Options and the OpenCV version."""
@@ -181,7 +218,9 @@ class SGBMLabeler(Labeler):
         tau = float(self.opts["lr_tolerance_px"])
         if self.opts["right_pass"] == "full":
             dr = self.matcher(dmin, num).compute(np.ascontiguousarray(gr[:, ::-1]), np.ascontiguousarray(gl[:, ::-1]))
-            return dr[:, ::-1].astype(np.float32) / 16.0, dmin, tau
+            out = dr[:, ::-1].astype(np.float32)
+            out *= 1.0 / 16.0
+            return out, dmin, tau
         H, W = gl.shape
         size = (W // 2, H // 2)
         lh, rh = (cv2.resize(x, size, interpolation=cv2.INTER_AREA) for x in (gl, gr))
@@ -205,31 +244,51 @@ class SGBMLabeler(Labeler):
         dmin, num = self.disparity_range(fx, baseline_m, doffs, W)
         gl = cv2.cvtColor(np.ascontiguousarray(left), cv2.COLOR_RGB2GRAY)
         gr = cv2.cvtColor(np.ascontiguousarray(right), cv2.COLOR_RGB2GRAY)
-        dl = self.matcher(dmin, num).compute(gl, gr).astype(np.float32) / 16.0
+        dl = self.matcher(dmin, num).compute(gl, gr).astype(np.float32)
+        dl *= 1.0 / 16.0
         dr, rmin, tau = self._right_disparity(gl, gr, dmin, num)
         left_ok, right_ok = dl >= dmin, dr >= rmin
 
-        xr = np.clip(np.rint(np.arange(W, dtype=np.float32)[None, :] - dl), 0, W - 1).astype(np.intp)
-        dr_at = np.take_along_axis(dr, xr, 1)
+        # the right disparity at each left pixel's match (nearest pixel; outside the image: none)
+        H = left.shape[0]
+        if (H, W) not in self._rows:
+            self._rows[(H, W)] = np.repeat(np.arange(H, dtype=np.float32)[:, None], W, 1)
+        match_x = np.arange(W, dtype=np.float32)[None, :] - dl
+        dr_at = cv2.remap(dr, match_x, self._rows[(H, W)], cv2.INTER_NEAREST, borderValue=float(rmin - 1))
         checked = left_ok & (dr_at >= rmin)
-        delta = np.where(checked, np.abs(dl - dr_at), 0.0).astype(np.float32)
-        c_lr = np.where(checked, 1.0 / (1.0 + (delta / tau) ** 2), np.float32(self.opts["unchecked_confidence"]))
+        delta = dl - dr_at
+        np.abs(delta, out=delta)
+        delta[~checked] = 0.0
         warped = _forward_warp(dr, right_ok)
-        from_right = ~left_ok & np.isfinite(warped)
+        from_right = ~left_ok & (warped > -np.inf)
         d = np.where(left_ok, dl, np.where(from_right, warped, 0.0)).astype(np.float32)
         disp = d - doffs
         good = (left_ok | from_right) & (disp > 0)
 
-        sigma, density = _smoothness(d, good, self.opts["smooth_window"])
-        conf = c_lr * density / (1.0 + sigma / self.opts["smooth_scale_px"])
-        conf = np.where(good, conf, 0.0).astype(np.float32)
-        depth = np.where(good, fx * baseline_m / np.where(good, disp, 1.0), 0.0).astype(np.float32)
+        # expected disparity error² = σ² + q² + Δ², relative depth error = sqrt of it / disparity
+        err2, density = _smoothness(d, good, self.opts["smooth_window"])
+        err2 += delta * delta
+        err2 += float(self.opts["subpixel_px"]) ** 2
+        disp[~good] = 1.0
+        rel = np.sqrt(err2)
+        rel /= disp * float(self.opts["relative_error"])
+        rel += 1.0
+        c_lr = delta / tau
+        c_lr *= c_lr
+        c_lr += 1.0
+        np.divide(density, c_lr, out=c_lr)
+        c_lr[~checked] = density[~checked] * float(self.opts["unchecked_confidence"])
+        conf = c_lr
+        conf /= rel
+        conf[~good] = 0.0
+        depth = np.float32(fx * baseline_m) / disp
+        depth[~good] = 0.0
         both = checked & good
         n_both = int(np.count_nonzero(both))
         stats = {
             "disparity_range": [dmin, dmin + num],
             "matched_fraction": np.count_nonzero(good) / good.size,
             "checked_fraction": n_both / good.size,
-            "median_lr_px": float(np.median(delta[both])) if n_both else None,
+            "median_lr_px": _median_on_grid(delta, both, 1.0 / 16.0),
         }
         return StereoLabel(depth, conf, None, stats)
