@@ -57,27 +57,39 @@ def run(pairs, tmp: Path, name: str, **options):
     return secs, rows, np.array(kept), np.concatenate(errs)
 
 
+def grey_pair(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The grey images the sgbm labeler matches (and so the bare calls it is compared with)."""
+    import cv2
+
+    return cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+
+
 def bare(pairs, rows, right_pass: bool) -> float:
-    """Seconds per frame of bare cv2.StereoSGBM calls (same settings) on the rectified frames."""
+    """Seconds per frame of bare cv2.StereoSGBM calls (same settings) on the rectified frames,
+    grey as the labeler matches them (the conversion counted)."""
     from surgical3d import dataset
     from surgical3d.pseudolabel import labelers
 
     lab = labelers.create("sgbm")
     imgs = [(dataset.decode_image(r["left_image"]), dataset.decode_image(r["right_image"])) for r in rows]
     K = np.asarray(rows[0]["left_K"]).reshape(3, 3)
-    m = lab.matcher(*lab.disparity_range(K[0, 0], rows[0]["baseline_m"]))
+    W = imgs[0][0].shape[1]
+    m = lab.matcher(*lab.disparity_range(K[0, 0], rows[0]["baseline_m"], width=W))
     t = time.perf_counter()
     for left, right in imgs:
-        m.compute(left, right)
+        gl, gr = grey_pair(left, right)
+        m.compute(gl, gr)
         if right_pass:
-            m.compute(np.ascontiguousarray(right[:, ::-1]), np.ascontiguousarray(left[:, ::-1]))
+            m.compute(np.ascontiguousarray(gr[:, ::-1]), np.ascontiguousarray(gl[:, ::-1]))
     return (time.perf_counter() - t) / len(imgs)
 
 
-def per_frame(pairs, rows, right_pass: str, repeats: int = 2) -> tuple[float, float, float]:
-    """Median seconds per frame, interleaved so that machine load hits all three alike: our
-    per-frame work (rectify, label, filter, encode the row), one bare cv2 SGBM call, and the
-    two bare calls (left + mirrored right) the consistency check needs."""
+def per_frame(pairs, rows, right_pass: str, repeats: int = 2) -> tuple[float, float, float, float]:
+    """Median seconds per frame, interleaved so that machine load hits all four alike: our
+    per-frame work (rectify, label, filter, encode the row), the labelling alone (the labeler,
+    masks and filter: ``label_frame``), one bare cv2 SGBM call, and the
+    two bare calls (left + mirrored right) the consistency check needs, on grey images with the
+    labeler's disparity range."""
     import test_pseudolabel_helpers as ph
 
     from surgical3d.pseudolabel import labelers
@@ -91,13 +103,15 @@ def per_frame(pairs, rows, right_pass: str, repeats: int = 2) -> tuple[float, fl
     rect = rectify_calibration(load_calibration(ph.rectified_yaml(tmp / "c.yaml", K)), (W, H))
     lab = labelers.create("sgbm", right_pass=right_pass)
     opts = PseudolabelOptions(min_valid_fraction=0.0)
-    m = lab.matcher(*lab.disparity_range(K[0, 0], rect.baseline_m))
-    ours, one, two = [], [], []
+    m = lab.matcher(*lab.disparity_range(K[0, 0], rect.baseline_m, width=W))
+    ours, labelling, one, two = [], [], [], []
     for _ in range(repeats):
         for p in pairs:
             t = time.perf_counter()
             left, right = rect.apply(p.left, p.right)
+            t_label = time.perf_counter()
             label, keep, _thr, _ = label_frame(left, right, rect, lab, opts)
+            labelling.append(time.perf_counter() - t_label)
             make_row(
                 "k",
                 "v",
@@ -114,11 +128,12 @@ def per_frame(pairs, rows, right_pass: str, repeats: int = 2) -> tuple[float, fl
             )
             ours.append(time.perf_counter() - t)
             t = time.perf_counter()
-            m.compute(p.left, p.right)
+            gl, gr = grey_pair(p.left, p.right)
+            m.compute(gl, gr)
             one.append(time.perf_counter() - t)
-            m.compute(np.ascontiguousarray(p.right[:, ::-1]), np.ascontiguousarray(p.left[:, ::-1]))
+            m.compute(np.ascontiguousarray(gr[:, ::-1]), np.ascontiguousarray(gl[:, ::-1]))
             two.append(time.perf_counter() - t)
-    return float(np.median(ours)), float(np.median(one)), float(np.median(two))
+    return float(np.median(ours)), float(np.median(labelling)), float(np.median(one)), float(np.median(two))
 
 
 def main() -> None:
@@ -146,10 +161,14 @@ def main() -> None:
                 )
                 print(f"    bare cv2 SGBM, left only: {one * 1e3:7.1f} ms  -> ratio {per / one:4.2f}x")
                 print(f"    bare cv2 SGBM, left + mirrored right: {two * 1e3:7.1f} ms  -> ratio {per / two:4.2f}x")
-                ours, b1, b2 = per_frame(pairs, rows, name)
+                ours, lab_s, b1, b2 = per_frame(pairs, rows, name)
                 print(
                     f"    per-frame work alone (interleaved medians): ours {ours * 1e3:7.1f} ms, bare left "
                     f"{b1 * 1e3:7.1f} ms ({ours / b1:4.2f}x), bare left + right {b2 * 1e3:7.1f} ms ({ours / b2:4.2f}x)"
+                )
+                print(
+                    f"    labelling alone (labeler, masks, filter): {lab_s * 1e3:7.1f} ms = {lab_s / b2:4.2f}x "
+                    f"the bare left + right calls"
                 )
                 print(
                     f"    kept fraction {kept.mean():.3f} (min {kept.min():.3f}); kept-pixel |rel depth error| "

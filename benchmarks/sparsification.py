@@ -7,7 +7,11 @@ medians measured in this one run. "@bare" is the AbsRel of our most confident pi
 check's coverage (the same number of pixels it keeps). The bare baseline and the pairs' rigs are
 tests/pseudolabel/test_sgbm_real.py's.
 
-    python benchmarks/sparsification.py [--repeats 3] [--no-render]
+    python benchmarks/sparsification.py [--repeats 3] [--no-render] [--renders 6]
+    python benchmarks/sparsification.py --labeler geometry|vggt --checkpoint C   # a learned labeler
+
+With ``--labeler`` the same figures are printed for that labeler (its default options and the
+pipeline's default filter) against the same bare check; its time is per frame on this CPU.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ def cases(render: bool, renders: int = 6):
     return out
 
 
-def timing(c, repeats: int) -> tuple[float, float]:
+def timing(c, repeats: int, lab=None) -> tuple[float, float]:
     """Median seconds of our labelling (labeler + exclusion masks + filter) and of the two bare
     SGBM calls (left, mirrored right) on grey images, interleaved so load hits both alike."""
     import cv2
@@ -51,7 +55,7 @@ def timing(c, repeats: int) -> tuple[float, float]:
 
     from surgical3d.pseudolabel import labelers
 
-    lab = labelers.create("sgbm")
+    lab = lab or labelers.create("sgbm")
     m = T.bare_sgbm(*reversed(T.bare_range(c.K_left, c.K_right, c.baseline_m, c.left.shape[1])))
     ours, bare = [], []
     for _ in range(repeats):
@@ -74,16 +78,22 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--no-render", action="store_true")
     ap.add_argument("--renders", type=int, default=6, help="rendered scenes (quickstart, 192x160)")
+    ap.add_argument("--labeler", default="sgbm", help="sgbm (default), geometry or vggt")
+    ap.add_argument("--checkpoint", help="the checkpoint of a learned labeler")
     args = ap.parse_args()
-    print(f"opencv {cv2.__version__}, {cv2.getNumThreads()} threads")
+    from surgical3d.pseudolabel import labelers
+
+    kwargs = {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    lab = labelers.create(args.labeler, **kwargs)
+    print(f"opencv {cv2.__version__}, {cv2.getNumThreads()} threads; labeler {lab.identity}")
     print(
         f"{'pair':22s} {'size':>9s} | {'coverage bare/ours':>18s} | {'AbsRel bare/ours/@bare':>26s} | "
         f"{'AUSE bare/ours':>15s} | {'ms ours/2 bare':>14s}  ratio"
     )
     rows = []
     for c in cases(not args.no_render, args.renders):
-        r = T.compare(c)
-        t_ours, t_bare = timing(c, args.repeats)
+        r = T.compare(c, labeler=lab)
+        t_ours, t_bare = timing(c, args.repeats, lab)
         H, W = c.gt_m.shape
         print(
             f"{c.name:22s} {W:4d}x{H:<4d} | {r['bare_coverage']:8.3f} {r['ours_coverage']:8.3f}  | "

@@ -134,11 +134,12 @@ def ours(c: Case, opts: PseudolabelOptions | None = None, labeler=None):
     return label, keep
 
 
-def compare(c: Case) -> dict[str, float]:
-    """Coverage, kept AbsRel and AUSE of the bare check and of ours; the AUSE is over the pixels
-    with ground truth that both estimate (the same left disparities: the same errors)."""
+def compare(c: Case, labeler=None) -> dict[str, float]:
+    """Coverage, kept AbsRel and AUSE of the bare check and of ours (the default ``sgbm``, or
+    ``labeler`` with the default filter); the AUSE is over the pixels with ground truth that
+    both estimate (for sgbm the same left disparities: the same errors)."""
     b = bare_lr_check(c)
-    label, keep = ours(c)
+    label, keep = ours(c, labeler=labeler)
     common = (c.gt_m > 0) & (b.depth_m > 0) & (label.depth_m > 0)
     eb, eo = metrics.abs_rel_errors(b.depth_m, c.gt_m), metrics.abs_rel_errors(label.depth_m, c.gt_m)
     return {
