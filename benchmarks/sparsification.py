@@ -80,7 +80,10 @@ def main() -> None:
     ap.add_argument("--renders", type=int, default=6, help="rendered scenes (quickstart, 192x160)")
     ap.add_argument("--labeler", default="sgbm", help="sgbm (default), geometry or vggt")
     ap.add_argument("--checkpoint", help="the checkpoint of a learned labeler")
+    ap.add_argument("--threads", type=int, help="OpenCV threads (default: OpenCV's; 1 is steadier on a loaded machine)")
     args = ap.parse_args()
+    if args.threads:
+        cv2.setNumThreads(args.threads)
     from surgical3d.pseudolabel import labelers
 
     kwargs = {"checkpoint": args.checkpoint} if args.checkpoint else {}

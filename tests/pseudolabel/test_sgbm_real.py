@@ -124,6 +124,17 @@ def bare_lr_check(c: Case, matcher=None) -> Bare:
     return Bare(depth, keep, np.where(est, conf, 0.0))
 
 
+def eligible(c: Case, depth_m: np.ndarray, opts: PseudolabelOptions | None = None) -> np.ndarray:
+    """Pixels the pipeline's filter could keep whatever their confidence: an estimate inside the
+    depth range, not excluded by the default masks nor outside the rectified image."""
+    opts = opts or PseudolabelOptions()
+    return (
+        (depth_m >= opts.min_depth_m)
+        & (depth_m <= opts.max_depth_m)
+        & ~exclusion_mask(c.left, opts.masks, outside=True)
+    )
+
+
 def ours(c: Case, opts: PseudolabelOptions | None = None, labeler=None):
     """The default ``sgbm`` labeler and the pipeline's filter: (label, keep)."""
     opts = opts or PseudolabelOptions()
@@ -148,7 +159,11 @@ def compare(c: Case, labeler=None) -> dict[str, float]:
         "bare_absrel": metrics.abs_rel(b.depth_m, c.gt_m, b.keep),
         "ours_absrel": metrics.abs_rel(label.depth_m, c.gt_m, keep),
         "ours_absrel_at_bare": kept_abs_rel_at(
-            label.depth_m, label.confidence, c.gt_m, int(np.count_nonzero(b.keep & (c.gt_m > 0)))
+            label.depth_m,
+            label.confidence,
+            c.gt_m,
+            int(np.count_nonzero(b.keep & (c.gt_m > 0))),
+            eligible(c, label.depth_m),
         ),
         "bare_ause": metrics.ause(eb[common], b.confidence[common]),
         "ours_ause": metrics.ause(eo[common], label.confidence[common]),
@@ -319,9 +334,14 @@ def rendered(renderer_factory, tmp_path_factory):
     return [Case(f"render{i}", p.left, p.right, p.K, p.K, BASELINE_M, p.depth_m) for i, p in enumerate(pairs)]
 
 
-def kept_abs_rel_at(depth_m: np.ndarray, confidence: np.ndarray, gt_m: np.ndarray, n: int) -> float:
-    """AbsRel of the ``n`` most confident pixels with ground truth and an estimate."""
+def kept_abs_rel_at(
+    depth_m: np.ndarray, confidence: np.ndarray, gt_m: np.ndarray, n: int, eligible: np.ndarray | None = None
+) -> float:
+    """AbsRel of the ``n`` most confident pixels with ground truth and an estimate (and, given
+    ``eligible``, that the filter could keep: not masked, inside the depth range)."""
     has = (gt_m > 0) & (depth_m > 0)
+    if eligible is not None:
+        has &= eligible
     err = metrics.abs_rel_errors(depth_m, gt_m)[has]
     order = np.argsort(-confidence[has], kind="stable")
     return float(err[order[:n]].mean())
@@ -344,7 +364,7 @@ def test_default_sgbm_ranks_better_and_keeps_more_than_bare_on_renders(rendered)
         ause_b, ause_o = metrics.ause(eb, bare.confidence[common]), metrics.ause(eo, label.confidence[common])
         assert ause_o < ause_b, (c.name, ause_o, ause_b)
         n = int(np.count_nonzero(bare.keep & (c.gt_m > 0)))
-        at_bare = kept_abs_rel_at(label.depth_m, label.confidence, c.gt_m, n)
+        at_bare = kept_abs_rel_at(label.depth_m, label.confidence, c.gt_m, n, eligible(c, label.depth_m))
         assert at_bare < metrics.abs_rel(bare.depth_m, c.gt_m, bare.keep), (c.name, at_bare)
 
 
@@ -354,6 +374,7 @@ def test_kept_abs_rel_at_takes_the_most_confident_pixels():
     conf = np.array([[0.9, 0.5, 0.7, 1.0]])  # the last pixel has no ground truth
     assert kept_abs_rel_at(depth, conf, gt, 2) == pytest.approx((0.1 + 1.0) / 2)
     assert kept_abs_rel_at(depth, conf, gt, 1) == pytest.approx(0.1)
+    assert kept_abs_rel_at(depth, conf, gt, 1, np.array([[False, True, True, True]])) == pytest.approx(1.0)
 
 
 def test_outside_and_specular_masks_match_a_plain_computation():

@@ -261,9 +261,11 @@ class SGBMLabeler(Labeler):
         delta[~checked] = 0.0
         warped = _forward_warp(dr, right_ok)
         from_right = ~left_ok & (warped > -np.inf)
-        d = np.where(left_ok, dl, np.where(from_right, warped, 0.0)).astype(np.float32)
+        d = np.where(left_ok, dl, warped)
+        matched = left_ok | from_right
+        d[~matched] = 0.0
         disp = d - doffs
-        good = (left_ok | from_right) & (disp > 0)
+        good = matched & (disp > 0)
 
         # expected disparity error² = σ² + q² + Δ², relative depth error = sqrt of it / disparity
         err2, density = _smoothness(d, good, self.opts["smooth_window"])
