@@ -165,8 +165,9 @@ def compare(c: Case, labeler=None) -> dict[str, float]:
             int(np.count_nonzero(b.keep & (c.gt_m > 0))),
             eligible(c, label.depth_m),
         ),
-        "bare_ause": metrics.ause(eb[common], b.confidence[common]),
-        "ours_ause": metrics.ause(eo[common], label.confidence[common]),
+        # a learned labeler may give no depth at all (no metric scale): no common pixels, no AUSE
+        "bare_ause": metrics.ause(eb[common], b.confidence[common]) if common.any() else float("nan"),
+        "ours_ause": metrics.ause(eo[common], label.confidence[common]) if common.any() else float("nan"),
         "common": float(common.sum() / (c.gt_m > 0).sum()),
     }
 
@@ -344,7 +345,7 @@ def kept_abs_rel_at(
         has &= eligible
     err = metrics.abs_rel_errors(depth_m, gt_m)[has]
     order = np.argsort(-confidence[has], kind="stable")
-    return float(err[order[:n]].mean())
+    return float(err[order[:n]].mean()) if n > 0 and has.any() else float("nan")
 
 
 def test_default_sgbm_ranks_better_and_keeps_more_than_bare_on_renders(rendered):
