@@ -34,6 +34,19 @@ Other figures, each printed by one flag (with any of them only those run, not th
     python benchmarks/render.py --breakdown --fragments --recipe recipes/surgical3d.toml --sizes 1920x1080
     python benchmarks/render.py --scaling --recipe recipes/surgical3d.toml --sizes 1920x1080 --samples 12
     python benchmarks/render.py --quickstart --repeat 3
+
+``--compare TREE`` measures this tree against another checkout of the project (e.g.
+``git archive 5a4f410 | tar -x -C /tmp/before``) in the same run, interleaved: for each of
+``--repeat`` rounds, each tree in its own subprocess (``PYTHONPATH`` = that tree, the recipe path
+resolved inside it, so each renders its own version of the recipe), the order alternating
+(ABBA...) so drift in the machine's load falls on both alike. Per round the 1-worker pipeline
+time and the bare render time of each tree, wall and CPU seconds (all threads and child processes:
+what a saturated machine pays); then the after / before per-pair ratios (median over rounds, and
+the ratio of the medians). With ``--breakdown`` the two trees' breakdowns, also
+interleaved (the other tree need not have ``--breakdown``: this script's inner code runs there).
+
+    python benchmarks/render.py --compare /tmp/before --recipe recipes/surgical3d.toml \\
+        --sizes 1920x1080 --backends egl --samples 6 --repeat 3
 """
 
 from __future__ import annotations
@@ -50,12 +63,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _recipe(size: str, samples: int, recipe: str, per_shard: int = 2):
+def _recipe(size: str, samples: int, recipe: str, per_shard: int = 2, root: Path = ROOT):
     from surgical3d.recipe import load_recipe
 
     w, h = size.split("x")
     return load_recipe(
-        ROOT / recipe,
+        root / recipe,
         overrides=[
             f"render.width={w}",
             f"render.height={h}",
@@ -80,7 +93,8 @@ def inner(args: argparse.Namespace) -> None:
     )
 
     select_backend(args.backend)
-    recipe = _recipe(args.size, args.samples, args.recipe, args.per_shard)
+    root = Path(args.root) if args.root else ROOT
+    recipe = _recipe(args.size, args.samples, args.recipe, args.per_shard, root)
     result: dict[str, float | str | int] = {"size": args.size, "backend": args.backend, "samples": args.samples}
     if args.mode == "breakdown":
         result.update(breakdown(recipe, args.samples))
@@ -107,10 +121,11 @@ def inner(args: argparse.Namespace) -> None:
             if args.workers == 1:
                 # Warm up imports, the GL context and shader compilation (a one-off per process,
                 # nothing against 30,000 pairs), so the figure is the steady state.
-                render_dataset(_recipe(args.size, 2, args.recipe), Path(tmp) / "warm")
-            t = time.perf_counter()
+                render_dataset(_recipe(args.size, 2, args.recipe, root=root), Path(tmp) / "warm")
+            t, cpu = time.perf_counter(), _cpu_s()
             render_dataset(recipe, Path(tmp) / "ds", workers=args.workers, executor=args.executor)
             result[f"pipeline_w{args.workers}_s"] = time.perf_counter() - t
+            result[f"pipeline_w{args.workers}_cpu_s"] = _cpu_s() - cpu
         print(json.dumps(result))
         return
     W, H = recipe.render.width, recipe.render.height
@@ -121,10 +136,14 @@ def inner(args: argparse.Namespace) -> None:
             stage = build_stage(draw_sample(recipe, i), Path(tmp))
             scenes.append((stage_to_scene(stage), stage_cameras(stage)))
     r.render_scene(*scenes[0])  # warm-up: shader compilation, framebuffers
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), _cpu_s()
     for scene, cams in scenes:
         r.render_scene(scene, cams)
     result["bare_s"] = time.perf_counter() - t
+    result["bare_cpu_s"] = _cpu_s() - cpu
+    if args.skip_pyrender:
+        print(json.dumps(result))
+        return
     # For reference, what a plain pyrender user gets: its default pass per eye (antialiased RGB
     # and the multisampled depth blit) on the same meshes and lights.
     pyrender = _pyrender_module()
@@ -147,6 +166,14 @@ def inner(args: argparse.Namespace) -> None:
             scene.remove_node(node)
     result["pyrender_s"] = total * len(pscenes) / max(len(pscenes) - 1, 1)
     print(json.dumps(result))
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process (all its threads: llvmpipe's too) and its finished children."""
+    import resource
+
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 STAGES = ("draw", "usd_build", "stage_read", "raster", "effects", "encode", "write")
@@ -195,7 +222,7 @@ def breakdown(recipe, samples: int) -> dict[str, float]:
             eyes = renderer.render_scene(scene, cams)
             t4 = time.perf_counter()
             shaded = {
-                eye: EyeRender(apply_effects(e.rgb, e.K, sample.effects, j), e.depth_m, e.instances, e.K, e.cam2world)
+                eye: EyeRender(_effects(apply_effects, e, sample.effects, j), e.depth_m, e.instances, e.K, e.cam2world)
                 for j, (eye, e) in enumerate(eyes.items())
             }
             t5 = time.perf_counter()
@@ -217,6 +244,15 @@ def breakdown(recipe, samples: int) -> dict[str, float]:
     out["total_wall_s"] = wall / samples
     out["total_cpu_s"] = cpu / samples
     return out
+
+
+def _effects(apply_effects, e, params: dict, eye: int):
+    """``apply_effects`` as the worker calls it: with the camera head's gain where the tree
+    has one (sensor noise scales with it), without in older trees."""
+    gain = getattr(e, "gain", None)
+    if gain is None:
+        return apply_effects(e.rgb, e.K, params, eye)
+    return apply_effects(e.rgb, e.K, params, eye, gain=gain)
 
 
 def fragments(recipe, samples: int) -> dict[str, float]:
@@ -351,7 +387,10 @@ def _cmd(
     samples: int = 0,
     per_shard: int = 2,
     mode: str = "pipeline",
+    tree: Path | None = None,
 ) -> list[str]:
+    # In another tree (--compare) the recipe resolves there and pyrender's reference is skipped.
+    extra = ["--root", str(tree), "--skip-pyrender"] if tree is not None else []
     return [
         sys.executable,
         __file__,
@@ -372,6 +411,7 @@ def _cmd(
         executor,
         "--per-shard",
         str(per_shard),
+        *extra,
     ]
 
 
@@ -454,6 +494,67 @@ def print_scaling(args: argparse.Namespace, size: str, backend: str) -> None:
     )
 
 
+def _run_in(args: argparse.Namespace, tree: Path, size: str, backend: str, workers: int, mode: str) -> dict:
+    """One inner measurement of ``tree`` (its own package on ``PYTHONPATH``, its own recipe)."""
+    other = tree != ROOT
+    cmd = _cmd(args, size, backend, workers, args.recipe, mode=mode, tree=tree if other else None)
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    if mode == "breakdown":
+        env["LP_NUM_THREADS"] = "1"
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=tree, env=env)
+    return _result(cmd, res.returncode, res.stdout, res.stderr)
+
+
+def print_compare(args: argparse.Namespace, size: str, backend: str, before: Path) -> None:
+    """This tree ("after") against ``before``, measured interleaved: ``--repeat`` rounds, the
+    order alternating ABBA, each measurement its own process."""
+    import statistics
+
+    trees = {"after": ROOT, "before": before}
+    n = args.samples
+    keys = ["pipeline_w1_s", "pipeline_w1_cpu_s", "bare_s", "bare_cpu_s"] if not args.breakdown else ["total_wall_s"]
+    times: dict[str, dict[str, list[float]]] = {t: {k: [] for k in keys} for t in trees}
+    stages: dict[str, list[dict]] = {t: [] for t in trees}
+    for k in range(args.repeat):
+        order = ["before", "after"] if k % 2 == 0 else ["after", "before"]
+        for name in order:
+            if args.breakdown:
+                b = _run_in(args, trees[name], size, backend, 0, "breakdown")
+                stages[name].append(b)
+                times[name]["total_wall_s"].append(b["total_wall_s"] * n)
+                cells = "  ".join(f"{s} {b[f'{s}_s']:.3f}" for s in STAGES)
+                print(
+                    f"{size:>10} {backend:>7} round {k + 1} {name:>6} breakdown, s per pair (LP_NUM_THREADS=1): "
+                    f"{cells}; total wall {b['total_wall_s']:.3f}, cpu {b['total_cpu_s']:.3f} core-s",
+                    flush=True,
+                )
+                continue
+            res = _run_in(args, trees[name], size, backend, 1, "pipeline")
+            res.update(_run_in(args, trees[name], size, backend, 0, "pipeline"))
+            for key in keys:
+                times[name][key].append(res[key])
+            print(
+                f"{size:>10} {backend:>7} round {k + 1} {name:>6}: w1 {res['pipeline_w1_s'] / n:.3f} s/pair "
+                f"({res['pipeline_w1_cpu_s'] / n:.3f} CPU s), bare {res['bare_s'] / n:.3f} s/pair "
+                f"({res['bare_cpu_s'] / n:.3f} CPU s)",
+                flush=True,
+            )
+    for key in keys:
+        ratios = [a / b for a, b in zip(times["after"][key], times["before"][key], strict=True)]
+        med = {t: statistics.median(times[t][key]) / n for t in trees}
+        print(
+            f"{size:>10} {backend:>7} {key[:-2]}: after / before per-pair time, median of {args.repeat} rounds "
+            f"{statistics.median(ratios):.2f}x (rounds {', '.join(f'{r:.2f}' for r in ratios)}); "
+            f"medians {med['after']:.3f} / {med['before']:.3f} s per pair = {med['after'] / med['before']:.2f}x",
+            flush=True,
+        )
+    if args.breakdown:
+        for s in STAGES:
+            a = statistics.median(b[f"{s}_s"] for b in stages["after"])
+            b0 = statistics.median(b[f"{s}_s"] for b in stages["before"])
+            print(f"{size:>10} {backend:>7} {s:>10}: after {a:.3f}  before {b0:.3f} s per pair (medians)", flush=True)
+
+
 def print_quickstart(repeat: int) -> None:
     """Wall seconds of the README's quickstart command, each run into a fresh directory."""
     times = []
@@ -491,11 +592,27 @@ def main() -> None:
     p.add_argument("--fragments", action="store_true", help="print fragments rasterised per covered pixel")
     p.add_argument("--scaling", action="store_true", help="print what a second worker / process adds")
     p.add_argument("--quickstart", action="store_true", help="print the README quickstart command's wall time")
-    p.add_argument("--repeat", type=int, default=1, help="runs of --quickstart (the best is printed)")
+    p.add_argument(
+        "--repeat", type=int, default=1, help="runs of --quickstart (the best is printed), rounds of --compare"
+    )
     p.add_argument("--mode", default="pipeline", help=argparse.SUPPRESS)
+    p.add_argument("--root", default="", help=argparse.SUPPRESS)
+    p.add_argument("--skip-pyrender", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument(
+        "--compare",
+        default="",
+        metavar="TREE",
+        help="interleave measurements of this tree and TREE (another checkout); --repeat rounds",
+    )
     args = p.parse_args()
     if args.inner:
         inner(args)
+        return
+    if args.compare:
+        print(f"recipe {args.recipe}, {args.samples} stereo pairs per measurement, {os.cpu_count()} CPUs")
+        for size in args.sizes.split(","):
+            for backend in args.backends.split(","):
+                print_compare(args, size, backend, Path(args.compare).resolve())
         return
     if args.breakdown or args.fragments or args.scaling or args.quickstart:
         if args.quickstart:
