@@ -184,8 +184,8 @@ class ShadingProfile:
     with ``detail``, ``bump`` and ``subsurface``):
 
     - ``mottle``: albedo variation of multi-octave noise (fraction, ~10 mm to 0.3 mm);
-    - ``vessels``: contrast of two vessel networks (ridges of noise fields: ~10 mm and ~3 mm
-      apart), tinted ``vessel_rgb`` (veins blue-purple, arteries red, by a third field);
+    - ``vessels``: contrast of two vessel networks (ridges of noise fields: veins ~10 mm apart,
+      tinted ``vessel_rgb`` (blue-purple), and red capillaries / arterioles ~1.2 mm apart);
     - ``lobules``: liver-lobule / serosa granularity (~1-2 mm cells: lobules are 1-2.5 mm across);
     - ``bump_m``: height of the macro relief (m, the lobules and folds) and ``micro_m`` of the
       micro relief (m, ~0.1-0.5 mm wavelength) that breaks the wet coat's highlight into sparkles;

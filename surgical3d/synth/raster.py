@@ -17,13 +17,14 @@ Shading (``SURFACE_FRAG``), in linear light, for UsdPreviewSurface materials and
 - lights: radiance ``intensity * 2^exposure * colour / d^2`` from point and sphere lights, times
   the ShapingAPI cone (a smoothstep over ``coneSoftness`` of the cone half-angle) and the
   off-axis ``cos^focus`` falloff; distant lights; a dome light as ambient ``albedo * L``;
-- procedural tissue detail (materials with :attr:`DrawMaterial.procedural`): five octaves of a
-  band-limited noise volume (a tiling 3D texture, trilinear-mipmapped, so octaves finer than a
-  pixel fade out instead of aliasing) in the object's own metres give albedo mottling, vessel
-  networks and lobules, and from the same fields a height whose screen-space derivatives bump
-  the normal (base and coat lobes: the wet highlight breaks into sparkles); a subsurface term
-  (wrap lighting on the unbumped normal, tinted) takes ``scatter`` of the diffuse. Depth and ids
-  never depend on any of it;
+- procedural tissue detail (materials with :attr:`DrawMaterial.procedural`, their own program):
+  two fetches of band-limited noise volumes (tiling 3D textures whose channels each sum the
+  octaves they need, :data:`COARSE_BANDS`, :data:`FINE_BANDS`; trilinear-mipmapped, so bands
+  finer than a pixel fade out instead of aliasing) in the object's own metres give albedo
+  mottling, vessel networks and lobules, and from the same fields a height whose screen-space
+  derivatives bump the normal (base and coat lobes: the wet highlight breaks into sparkles); a
+  subsurface term (wrap lighting on the unbumped normal, tinted) takes ``scatter`` of the
+  diffuse. Depth and ids never depend on any of it;
 - the camera head: the colour is multiplied by a per-channel ``exposure`` (auto-exposure gain
   times white balance, :func:`surgical3d.synth.render.auto_exposure_gain`) before the sRGB
   encoding and its clipping; a linear float pass at low resolution is the meter.
@@ -89,8 +90,8 @@ uniform vec3 light_dir[MAX_LIGHTS];
 uniform vec3 light_rad[MAX_LIGHTS];
 uniform vec4 light_shape[MAX_LIGHTS];  // cos outer, cos inner, focus, kind (0 local, 1 distant)
 uniform uint instance_id;
-uniform sampler3D noise_tex;  // band-limited noise, 4 independent channels, tiling
-uniform int shade_detail;     // 1: the procedural detail below is on
+uniform sampler3D noise_coarse;  // band-summed noise, 4 independent channels, tiling (COARSE_BANDS)
+uniform sampler3D noise_fine;    // the same for the fine bands (FINE_BANDS)
 uniform vec3 detail;          // strengths: mottling, vessels, lobules
 uniform vec2 relief;          // macro and micro relief heights, metres
 uniform vec2 scatter;         // subsurface weight, wrap
@@ -122,13 +123,20 @@ float pow5(float x) {
 }
 
 vec3 to_srgb(vec3 c) {
+    // The sRGB curve 1.055 c^(1/2.4) - 0.055 as a quintic in sqrt(c), within 0.41 / 255 of it
+    // (below the 8-bit step): pow costs a log and an exp per channel on llvmpipe.
     c = clamp(c, 0.0, 1.0);
-    return mix(c * 12.92, 1.055 * pow(c, vec3(1.0 / 2.4)) - 0.055, step(vec3(0.0031308), c));
+    vec3 s = sqrt(c);
+    vec3 p = ((((0.27406579 * s - 0.94266224) * s + 1.3318565) * s - 1.08218248) * s + 1.45528591) * s - 0.03620703;
+    return mix(c * 12.92, p, step(vec3(0.0031308), c));
 }
 
-// One octave of noise: the volume's channels in about [-1, 1] (std 1/3) at ``p`` in tiles
-// (about 4 noise cycles per tile); trilinear mipmapping fades octaves finer than a pixel.
-vec4 nz(vec3 p) { return texture(noise_tex, p) * 2.0 - 1.0; }
+// The volumes' channels with their band weights restored (std = gain / 3; see COARSE_BANDS) at
+// ``p`` in tiles; trilinear mipmapping fades the bands finer than a pixel.
+const vec4 COARSE_GAIN = vec4(COARSE_GAINS);
+const vec4 FINE_GAIN = vec4(FINE_GAINS);
+vec4 coarse(vec3 p) { return (texture(noise_coarse, p) * 2.0 - 1.0) * COARSE_GAIN; }
+vec4 fine(vec3 p) { return (texture(noise_fine, p) * 2.0 - 1.0) * FINE_GAIN; }
 
 // A line where the field ``f`` crosses 0, ``w`` wide (in f units), widened to a pixel and faded
 // by as much when thinner, so distant vessels neither alias nor vanish abruptly.
@@ -149,29 +157,28 @@ void main() {
     vec3 n = ng;
     float sw = 0.0;
     float wrap = 0.0;
-    if (shade_detail == 1) {
-        // Five octaves in object metres: tiles of 40, 12, 5, 1.6 and 0.5 mm (wavelengths about
-        // 10, 3, 1.2, 0.4 and 0.12 mm), each turned against the last so no lattice lines up.
+#if DETAIL  // the program of procedural materials (llvmpipe runs both sides of a branch)
+    {
+        // Two fetches in object metres: the coarse volume in tiles of 40 mm (bands of 10, 3.3 and
+        // 1.25 mm), the fine one in tiles of 5 mm (1.25, 0.42, 0.16 mm), turned against it so no
+        // lattice lines up. Tiles per metre not whole numbers, so that offsets of whole metres
+        // do not land on the same pattern.
         vec3 q = o_pos + detail_offset;
-        vec4 a = nz(q * 25.0);
-        vec4 b = nz(ROT1 * q * 83.0 + 0.37);
-        vec4 c = nz(ROT2 * q * 200.0 + 0.71);
-        vec4 d = nz(ROT1 * q * 625.0 + 0.13);
-        vec4 e = nz(ROT2 * q * 2000.0 + 0.53);
-        float mott = 0.6 * a.r + 0.6 * b.r + 0.8 * c.r + 1.0 * d.r + 0.8 * e.r;
-        // Vessels: a large network (~10 mm meshes, warped by the next octave) and capillaries
-        // (~3 mm), shown where a mask field says; veins blue-purple, arteries red.
-        float big = ridge(a.g + 0.35 * b.b, 0.03) * smoothstep(-0.25, 0.15, a.a);
-        float small = 0.45 * ridge(b.g + 0.3 * c.b, 0.04) * smoothstep(0.0, 0.4, a.a + 0.5 * b.a);
-        float vess = clamp(detail.y * (big + small), 0.0, 1.0);
-        vec3 tint = mix(vessel_rgb, vec3(0.85, 0.22, 0.25), step(0.0, b.a));
-        // Lobules: ~1.2 mm cells with darker borders (where |c.r| is small), finer granules.
-        float cell = 1.0 - smoothstep(0.0, 0.25, abs(c.r));
-        albedo *= max(1.0 + detail.x * mott - detail.z * (0.45 * cell - 0.3 * d.g), 0.05);
-        albedo *= mix(vec3(1.0), tint, vess);
+        vec4 A = coarse(q * 24.7);
+        vec4 F = fine(ROT1 * q * 198.3 + 0.37);
+        float mott = A.r + F.r;
+        // Vessels: a large venous network (~10 mm meshes, warped) where a mask field says, and
+        // capillaries / arterioles (~1.2 mm meshes) around them: veins blue-purple, arteries red.
+        float mask = smoothstep(-0.25, 0.15, A.a);
+        float big = clamp(detail.y * ridge(A.g, 0.03) * mask, 0.0, 1.0);
+        float small = clamp(detail.y * 0.45 * ridge(F.a, 0.04) * smoothstep(-0.1, 0.3, A.a), 0.0, 1.0);
+        // Lobules: ~1.2 mm cells with darker borders (where |F.g| is small), finer granules.
+        float cell = 1.0 - smoothstep(0.0, 0.25, abs(F.g));
+        albedo *= max(1.0 + detail.x * mott - detail.z * (0.45 * cell - 0.23 * F.r), 0.05);
+        albedo *= mix(vec3(1.0), vessel_rgb, big) * mix(vec3(1.0), vec3(0.85, 0.22, 0.25), small);
+        float vess = max(big, small);
         // Relief from the same fields: folds and lobules (macro), micro-relief under the wet film.
-        float h = relief.x * (2.0 * a.b + 1.2 * b.b + 0.8 * c.b - 0.6 * detail.z * cell + 0.5 * vess)
-                + relief.y * (d.b + 0.6 * e.b + 0.4 * e.a);
+        float h = relief.x * (A.b - 0.6 * detail.z * cell + 0.5 * vess) + relief.y * F.b;
         // Bump mapping on unparametrised surfaces (Mikkelsen 2010): the height's screen-space
         // derivatives tilt the normal; no tangents needed.
         vec3 dpx = dFdx(w_pos);
@@ -184,6 +191,7 @@ void main() {
         sw = scatter.x;
         wrap = scatter.y;
     }
+#endif
     float nv = max(dot(n, v), 1e-3);
     float r = clamp(roughness, 0.04, 1.0);
     float cr = clamp(coat_roughness, 0.02, 1.0);
@@ -333,26 +341,76 @@ def projection_from_K(K: np.ndarray, width: int, height: int, znear: float, zfar
 # The process's context
 
 
-NOISE_SIZE = 64  # texels per edge of the noise volume
+NOISE_SIZE = 128  # texels per edge of each noise volume
 NOISE_SEED = 13
 
+#: The two noise volumes the procedural detail reads, one trilinear-mipmapped fetch each (on
+#: llvmpipe every 3D fetch costs about as much as the rest of the tissue shading, so the octaves
+#: are summed here, once per process, not per pixel). Per channel, its bands as (cycles per tile,
+#: weight): log-normal bands half an octave wide, each of unit variance, independent. The shader
+#: reads the coarse volume in tiles of 40 mm (bands of 10, 3.3 and 1.25 mm wavelength) and the
+#: fine one, turned against it, in tiles of 5 mm (1.25, 0.42 and 0.16 mm); mipmapping fades the
+#: bands finer than a pixel, band by band.
+COARSE_BANDS: tuple[tuple[tuple[float, float], ...], ...] = (
+    ((4, 0.6), (12, 0.6), (32, 0.8)),  # r: albedo mottling, coarse half
+    ((4, 1.0), (12, 0.35)),  # g: the large vessel network (its zero crossings), warped
+    ((4, 2.0), (12, 1.2), (32, 0.8)),  # b: macro relief (folds, lobules)
+    ((4, 1.0),),  # a: where vessels show
+)
+FINE_BANDS: tuple[tuple[tuple[float, float], ...], ...] = (
+    ((12, 1.0), (32, 0.8)),  # r: albedo mottling, fine half; granules
+    ((4, 1.0),),  # g: lobule / serosa cells (dark borders at its zero crossings)
+    ((12, 1.0), (32, 0.72)),  # b: micro relief under the wet film
+    ((4, 1.0), (12, 0.3)),  # a: capillary network (~1.2 mm meshes)
+)
 
-def noise_volume(n: int = NOISE_SIZE, seed: int = NOISE_SEED) -> np.ndarray:
-    """(n, n, n, 4) uint8: four independent tiling noise fields, band-limited to about 4 cycles
-    per tile (a log-normal band of half an octave), 128 +- 127 at +-3 sigma (so the shader's
-    ``2 t - 1`` has std 1/3). Fixed: the same bytes in every process."""
+
+def band_gains(bands) -> tuple[float, ...]:
+    """Per channel the std of its weighted band sum (the volume stores each channel normalised;
+    the shader multiplies it back)."""
+    return tuple(float(np.sqrt(sum(w * w for _, w in ch))) for ch in bands)
+
+
+def noise_volume(bands=COARSE_BANDS, n: int = NOISE_SIZE, seed: int = NOISE_SEED) -> np.ndarray:
+    """(n, n, n, 4) uint8: four independent tiling noise fields, channel ``c`` the sum of the
+    bands ``bands[c]`` (see :data:`COARSE_BANDS`), normalised to 128 +- 127 at +-3 sigma (so the
+    shader's ``2 t - 1`` has std 1/3). Two channels per inverse FFT (the real and imaginary
+    parts of filtered complex white noise are independent). Fixed: the same bytes in every
+    process."""
     rng = np.random.default_rng(seed)
-    k = np.fft.fftfreq(n) * n
+    k = (np.fft.fftfreq(n) * n).astype(np.float32)
     kk = np.sqrt(k[:, None, None] ** 2 + k[None, :, None] ** 2 + k[None, None, :] ** 2)
-    with np.errstate(divide="ignore"):
-        band = np.exp(-(np.log2(np.maximum(kk, 1e-9) / 4.0) ** 2) / (2 * 0.5**2))
-    band[0, 0, 0] = 0.0
+    log_k = np.log2(np.maximum(kk, 1e-6))
+
+    def band(cycles: float) -> np.ndarray:
+        b = np.exp(-((log_k - np.log2(cycles)) ** 2) / (2 * 0.5**2)).astype(np.float32)
+        b[0, 0, 0] = 0.0
+        return b / np.sqrt((b * b).mean())  # unit variance for unit white noise
+
+    cache: dict[float, np.ndarray] = {}
     out = np.empty((n, n, n, 4), np.uint8)
-    for c in range(4):
-        f = np.fft.ifftn(np.fft.fftn(rng.standard_normal((n, n, n))) * band).real
-        f /= f.std()
-        out[..., c] = np.clip(np.rint(127.5 + 127.0 * f / 3.0), 0, 255).astype(np.uint8)
+    for pair in ((0, 1), (2, 3)):
+        # White noise drawn in the frequency domain (uniform: the band filters make it Gaussian);
+        # of one draw, the real part of one channel's filtered field and the imaginary part of
+        # the other's are independent, so a pair costs one draw and two inverse FFTs.
+        z = rng.random((2, n, n, n), dtype=np.float32) - np.float32(0.5)
+        white = z[0] + 1j * z[1]
+        for c, part in zip(pair, (np.real, np.imag), strict=True):
+            power = sum(w * w * cache.setdefault(cyc, band(cyc)) ** 2 for cyc, w in bands[c])
+            f = part(np.fft.ifftn(white * np.sqrt(power)))
+            f /= f.std()
+            out[..., c] = np.clip(np.rint(127.5 + 127.0 * f / 3.0), 0, 255).astype(np.uint8)
     return out
+
+
+def surface_source(detail: bool) -> str:
+    """:data:`SURFACE_FRAG` with its constants filled in; ``detail``: with the procedural detail
+    (the program of materials with :attr:`DrawMaterial.procedural`), else without."""
+    src = SURFACE_FRAG.replace("MAX_LIGHTS", str(MAX_LIGHTS))
+    src = src.replace("#version 330 core\n", f"#version 330 core\n#define DETAIL {int(detail)}\n", 1)
+    for name, bands in (("COARSE_GAINS", COARSE_BANDS), ("FINE_GAINS", FINE_BANDS)):
+        src = src.replace(name, ", ".join(f"{g:.6f}" for g in band_gains(bands)))
+    return src
 
 
 def _create_platform(backend: str):
@@ -407,9 +465,12 @@ class Rasterizer:
 
         self.backend = backend
         self._platform = _create_platform(backend)
-        self.program = _link(VERT, SURFACE_FRAG.replace("MAX_LIGHTS", str(MAX_LIGHTS)))
+        # Two programs of one shader: with and without the procedural detail, so that plain
+        # materials (instruments, user meshes without a profile) do not pay for it.
+        self.programs = {True: _link(VERT, surface_source(True)), False: _link(VERT, surface_source(False))}
+        self.program = self.programs[True]
         self.depth_program = _link(VERT, DEPTH_FRAG)
-        self._loc: dict[str, int] = {}
+        self._loc: dict[tuple[int, str], int] = {}
         self._depth_loc = {n: GL.glGetUniformLocation(self.depth_program, n) for n in ("M", "P", "V")}
         self._fbo: dict[tuple, tuple[int, list[int]]] = {}
         self._layers: dict[int, list[int]] = {}  # base_layer framebuffers -> their renderbuffers
@@ -417,35 +478,45 @@ class Rasterizer:
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
         GL.glPixelStorei(GL.GL_UNPACK_ALIGNMENT, 1)
         self._vao = GL.glGenVertexArrays(1)
-        self._noise_tex = self._noise_texture()
+        GL.glActiveTexture(GL.GL_TEXTURE1)
+        self._noise_coarse = self._noise_texture(COARSE_BANDS, NOISE_SEED)
+        GL.glActiveTexture(GL.GL_TEXTURE2)
+        self._noise_fine = self._noise_texture(FINE_BANDS, NOISE_SEED + 1)
+        GL.glActiveTexture(GL.GL_TEXTURE0)
 
-    def _noise_texture(self) -> int:
+    def _noise_texture(self, bands, seed: int) -> int:
         from OpenGL import GL
 
-        vol = np.ascontiguousarray(noise_volume())
+        vol = np.ascontiguousarray(noise_volume(bands, seed=seed))
         n = vol.shape[0]
         tex = GL.glGenTextures(1)
-        GL.glActiveTexture(GL.GL_TEXTURE1)
         GL.glBindTexture(GL.GL_TEXTURE_3D, tex)
         GL.glTexImage3D(GL.GL_TEXTURE_3D, 0, GL.GL_RGBA8, n, n, n, 0, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE, vol)
         GL.glGenerateMipmap(GL.GL_TEXTURE_3D)
         GL.glTexParameteri(GL.GL_TEXTURE_3D, GL.GL_TEXTURE_MIN_FILTER, GL.GL_LINEAR_MIPMAP_LINEAR)
         GL.glTexParameteri(GL.GL_TEXTURE_3D, GL.GL_TEXTURE_MAG_FILTER, GL.GL_LINEAR)
-        # Isotropic filtering of a 3D volume sliced by a 2D surface blurs twice as much as the
-        # surface needs: one level sharper keeps the finest octave's contrast (noise cycles of
-        # >= 8 texels, so it does not alias).
-        GL.glTexParameterf(GL.GL_TEXTURE_3D, GL.GL_TEXTURE_LOD_BIAS, -1.0)
+        # Isotropic filtering of a 3D volume sliced by a 2D surface blurs more than the surface
+        # needs: half a level sharper keeps the finest band's contrast (>= 4 texels per cycle,
+        # so it does not alias).
+        GL.glTexParameterf(GL.GL_TEXTURE_3D, GL.GL_TEXTURE_LOD_BIAS, -0.5)
         for wrap in (GL.GL_TEXTURE_WRAP_S, GL.GL_TEXTURE_WRAP_T, GL.GL_TEXTURE_WRAP_R):
             GL.glTexParameteri(GL.GL_TEXTURE_3D, wrap, GL.GL_REPEAT)
-        GL.glActiveTexture(GL.GL_TEXTURE0)
         return int(tex)
 
     def loc(self, name: str) -> int:
+        """The location of uniform ``name`` in the program in use (:meth:`_use`)."""
         from OpenGL import GL
 
-        if name not in self._loc:
-            self._loc[name] = GL.glGetUniformLocation(self.program, name)
-        return self._loc[name]
+        key = (self.program, name)
+        if key not in self._loc:
+            self._loc[key] = GL.glGetUniformLocation(self.program, name)
+        return self._loc[key]
+
+    def _use(self, program: int) -> None:
+        from OpenGL import GL
+
+        GL.glUseProgram(program)
+        self.program = program
 
     # -- framebuffers ------------------------------------------------------------------------
     def framebuffer(self, width: int, height: int, samples: int, float_color: bool = False) -> int:
@@ -564,20 +635,36 @@ class Rasterizer:
         exposure: tuple[float, float, float] = (1.0, 1.0, 1.0),
         linear_out: bool = False,
     ) -> None:
-        from OpenGL import GL
 
         if len(scene.lights) > MAX_LIGHTS:
             raise GLError(f"{len(scene.lights)} lights in the scene; the renderer takes at most {MAX_LIGHTS}")
-        GL.glUseProgram(self.program)
+        for program in (self.programs[False], self.programs[True]):  # ends with the detail one in use
+            self._use(program)
+            self._frame_uniforms(scene, P, V, cam_pos, exposure, linear_out)
+
+    def _frame_uniforms(
+        self,
+        scene: DrawScene,
+        P: np.ndarray,
+        V: np.ndarray,
+        cam_pos: np.ndarray,
+        exposure: tuple[float, float, float],
+        linear_out: bool,
+    ) -> None:
+        from OpenGL import GL
+
         GL.glUniformMatrix4fv(self.loc("P"), 1, GL.GL_TRUE, P.astype(np.float32))
         GL.glUniformMatrix4fv(self.loc("V"), 1, GL.GL_TRUE, V.astype(np.float32))
         GL.glUniform3f(self.loc("cam_pos"), *map(float, cam_pos))
         GL.glUniform3f(self.loc("ambient"), *map(float, scene.ambient))
         GL.glUniform1i(self.loc("n_lights"), len(scene.lights))
         GL.glUniform1i(self.loc("albedo_tex"), 0)
-        GL.glUniform1i(self.loc("noise_tex"), 1)
+        GL.glUniform1i(self.loc("noise_coarse"), 1)
+        GL.glUniform1i(self.loc("noise_fine"), 2)
         GL.glActiveTexture(GL.GL_TEXTURE1)
-        GL.glBindTexture(GL.GL_TEXTURE_3D, self._noise_tex)
+        GL.glBindTexture(GL.GL_TEXTURE_3D, self._noise_coarse)
+        GL.glActiveTexture(GL.GL_TEXTURE2)
+        GL.glBindTexture(GL.GL_TEXTURE_3D, self._noise_fine)
         GL.glActiveTexture(GL.GL_TEXTURE0)
         GL.glUniform3f(self.loc("exposure"), *map(float, exposure))
         GL.glUniform1i(self.loc("linear_out"), 1 if linear_out else 0)
@@ -621,7 +708,7 @@ class Rasterizer:
             GL.glVertexAttribPointer(0, 3, GL.GL_FLOAT, GL.GL_FALSE, 0, None)
             GL.glBindBuffer(GL.GL_ELEMENT_ARRAY_BUFFER, it["bufs"][3])
             GL.glDrawElements(GL.GL_TRIANGLES, it["count"], GL.GL_UNSIGNED_INT, None)
-        GL.glUseProgram(self.program)
+        self._use(self.programs[True])
 
     def _draw_items(self, items: list[dict[str, Any]]) -> None:
         from OpenGL import GL
@@ -630,6 +717,8 @@ class Rasterizer:
         for it in items:
             m: DrawMesh = it["mesh"]
             mat = m.material
+            if self.program != self.programs[mat.procedural]:
+                self._use(self.programs[mat.procedural])
             GL.glUniformMatrix4fv(self.loc("M"), 1, GL.GL_TRUE, it["M"])
             GL.glUniformMatrix3fv(self.loc("N"), 1, GL.GL_TRUE, it["N"])
             GL.glUniform3f(self.loc("base_color"), *map(float, mat.base_color))
@@ -640,7 +729,6 @@ class Rasterizer:
             GL.glUniform1f(self.loc("coat_roughness"), float(mat.clearcoat_roughness))
             GL.glUniform1ui(self.loc("instance_id"), int(m.instance_id))
             GL.glUniform1f(self.loc("obj_scale"), float(it["obj_scale"]))
-            GL.glUniform1i(self.loc("shade_detail"), 1 if mat.procedural else 0)
             if mat.procedural:
                 GL.glUniform3f(self.loc("detail"), *map(float, mat.detail))
                 GL.glUniform2f(self.loc("relief"), *map(float, mat.relief_m))
@@ -843,7 +931,16 @@ class Rasterizer:
         GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
         GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
         GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
-        self._draw_items(self._near_first(items, world2cam))
+        # As in :meth:`_pass`: the depth pre-pass, so each meter pixel is shaded once.
+        GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
+        items = self._near_first(items, world2cam)
+        self._depth_prepass(items, P, world2cam)
+        GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
+        GL.glDepthFunc(GL.GL_LEQUAL)
+        GL.glDepthMask(GL.GL_FALSE)
+        self._draw_items(items)
+        GL.glDepthFunc(GL.GL_LESS)
+        GL.glDepthMask(GL.GL_TRUE)
         rgba = self._read(GL.GL_COLOR_ATTACHMENT0, width, height, GL.GL_RGBA, GL.GL_FLOAT, np.float32, 4)
         return np.ascontiguousarray(rgba[..., :3])
 
@@ -863,7 +960,8 @@ class Rasterizer:
             for fbo, rbs in self._fbo.values():
                 GL.glDeleteFramebuffers(1, [fbo])
                 GL.glDeleteRenderbuffers(len(rbs), rbs)
-            GL.glDeleteProgram(self.program)
+            for program in self.programs.values():
+                GL.glDeleteProgram(program)
         finally:
             self._fbo.clear()
             self._platform.delete_context()
