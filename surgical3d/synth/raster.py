@@ -586,6 +586,7 @@ class Rasterizer:
             obj_scale = abs(float(np.linalg.det(M[:3, :3]))) ** (1.0 / 3.0)
             lo, hi = m.positions.min(0), m.positions.max(0)
             centre = M[:3, :3] @ ((lo + hi) / 2) + M[:3, 3]
+            box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
             items.append(
                 {
                     "mesh": m,
@@ -596,6 +597,7 @@ class Rasterizer:
                     "N": Nm.astype(np.float32),
                     "obj_scale": obj_scale,
                     "centre": centre,
+                    "corners": np.c_[box @ M[:3, :3].T + M[:3, 3], np.ones(8)],  # world, homogeneous
                 }
             )
         return items
@@ -682,11 +684,21 @@ class Rasterizer:
             )
 
     @staticmethod
-    def _near_first(items: list[dict[str, Any]], world2cam: np.ndarray) -> list[dict[str, Any]]:
-        """``items`` by the camera depth of their centres, nearest first (so the pre-pass's
-        depth test rejects most hidden fragments early; both passes draw in this order)."""
-        z = [float(world2cam[2, :3] @ it["centre"] + world2cam[2, 3]) for it in items]
-        return [items[k] for k in np.argsort(z, kind="stable")]
+    def _near_first(items: list[dict[str, Any]], world2cam: np.ndarray, P: np.ndarray) -> list[dict[str, Any]]:
+        """The ``items`` in the view, by the camera depth of their centres, nearest first (so the
+        pre-pass's depth test rejects most hidden fragments early; both passes draw in this
+        order). Out of the view: every corner of the bounding box beyond one clip plane, so no
+        triangle of it can make a fragment (dropping it changes no pixel; it saves llvmpipe's
+        serial vertex and binning work, which a scene's off-screen organs dominate)."""
+        PV = P @ world2cam
+        kept = []
+        for it in items:
+            c = it["corners"] @ PV.T  # (8, 4) clip coordinates
+            w = c[:, 3:]
+            if not ((c[:, :3] > w).all(0).any() or (c[:, :3] < -w).all(0).any()):
+                kept.append(it)
+        z = [float(world2cam[2, :3] @ it["centre"] + world2cam[2, 3]) for it in kept]
+        return [kept[k] for k in np.argsort(z, kind="stable")]
 
     def _depth_prepass(self, items: list[dict[str, Any]], P: np.ndarray, world2cam: np.ndarray) -> None:
         """Fill the depth buffer only, so the shading pass (depth test LEQUAL, no depth writes)
@@ -800,7 +812,7 @@ class Rasterizer:
             GL.glBlitFramebuffer(0, 0, width, height, 0, 0, width, height, GL.GL_DEPTH_BUFFER_BIT, GL.GL_NEAREST)
             GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
         GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
-        items = self._near_first(items, world2cam)
+        items = self._near_first(items, world2cam, P)
         self._depth_prepass(items, P, world2cam)
         GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
         GL.glDepthFunc(GL.GL_LEQUAL)
@@ -879,7 +891,7 @@ class Rasterizer:
         ids = self._read(GL.GL_COLOR_ATTACHMENT2, width, height, GL.GL_RED_INTEGER, GL.GL_UNSIGNED_SHORT, np.uint16, 1)
         if antialias:
             bg = np.array([*scene.background, 1.0], np.float32)
-            items = self._near_first(items, world2cam)
+            items = self._near_first(items, world2cam, projection_from_K(K, width, height, znear, zfar))
             ms = self.framebuffer(width, height, 4)
             GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, ms)
             GL.glEnable(GL.GL_MULTISAMPLE)
@@ -931,16 +943,9 @@ class Rasterizer:
         GL.glClearBufferfv(GL.GL_COLOR, 1, np.zeros(4, np.float32))
         GL.glClearBufferuiv(GL.GL_COLOR, 2, np.zeros(4, np.uint32))
         GL.glClearBufferfv(GL.GL_DEPTH, 0, np.ones(1, np.float32))
-        # As in :meth:`_pass`: the depth pre-pass, so each meter pixel is shaded once.
-        GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
-        items = self._near_first(items, world2cam)
-        self._depth_prepass(items, P, world2cam)
-        GL.glDrawBuffers(3, [GL.GL_COLOR_ATTACHMENT0, GL.GL_COLOR_ATTACHMENT1, GL.GL_COLOR_ATTACHMENT2])
-        GL.glDepthFunc(GL.GL_LEQUAL)
-        GL.glDepthMask(GL.GL_FALSE)
-        self._draw_items(items)
-        GL.glDepthFunc(GL.GL_LESS)
-        GL.glDepthMask(GL.GL_TRUE)
+        # No depth pre-pass: at 1/64 of the pixels the triangle setup (serial on llvmpipe) of a
+        # second pass would cost more than the fragments it saves.
+        self._draw_items(self._near_first(items, world2cam, P))
         rgba = self._read(GL.GL_COLOR_ATTACHMENT0, width, height, GL.GL_RGBA, GL.GL_FLOAT, np.float32, 4)
         return np.ascontiguousarray(rgba[..., :3])
 

@@ -274,3 +274,42 @@ def test_shading_and_camera_head_travel_through_the_usd_stage(tmp_path):
     assert cam["white_balance"][1] == 1.0
     light = stage.GetPrimAtPath("/World/Rig/light").GetAttribute("inputs:exposure").Get()
     assert light == 0.0  # with auto exposure the drawn offset is the camera's, not the light's
+
+
+def test_meshes_out_of_view_are_skipped_and_change_no_pixel(render_sample, monkeypatch):
+    """The rasteriser drops a mesh whose bounding box lies wholly beyond one clip plane (behind
+    the camera, beside the view, past the far plane): every byte of RGB, depth and ids equals a
+    render that draws every mesh, and a mesh across the border of the view is kept."""
+    from surgical3d.synth import raster
+
+    half_w = 31.5 / 50.0 * 0.05  # the view's half-width at 5 cm
+    parts = [
+        sphere_part([0.0, 0.0, -0.05], 0.01),  # in view
+        sphere_part([half_w, 0.0, -0.05], 0.008),  # across the border
+        sphere_part([0.0, 0.0, 0.05], 0.01),  # behind the camera
+        sphere_part([0.5, 0.0, -0.05], 0.01),  # beside the view
+        sphere_part([0.0, 0.0, -50.0], 0.01),  # past the far plane
+    ]
+    sample = make_sample([[p] for p in parts], K, CAM, W=W, H=H)
+    culling = raster.Rasterizer._near_first
+    kept: list[int] = []
+
+    def spy(items, world2cam, P):
+        out = culling(items, world2cam, P)
+        kept.append(len(out))
+        return out
+
+    def keep_all(items, world2cam, P):
+        z = [float(world2cam[2, :3] @ it["centre"] + world2cam[2, 3]) for it in items]
+        return [items[k] for k in np.argsort(z, kind="stable")]
+
+    monkeypatch.setattr(raster.Rasterizer, "_near_first", staticmethod(spy))
+    _, culled = render_sample(sample)
+    monkeypatch.setattr(raster.Rasterizer, "_near_first", staticmethod(keep_all))
+    _, full = render_sample(sample)
+    assert kept and set(kept) == {2}, kept
+    for eye in ("left", "right"):
+        np.testing.assert_array_equal(culled[eye].rgb, full[eye].rgb)
+        np.testing.assert_array_equal(culled[eye].depth_m, full[eye].depth_m)
+        np.testing.assert_array_equal(culled[eye].instances, full[eye].instances)
+        assert set(np.unique(full[eye].instances)) == {0, 1, 2}
