@@ -135,6 +135,7 @@ vec3 to_srgb(vec3 c) {
 // ``p`` in tiles; trilinear mipmapping fades the bands finer than a pixel.
 const vec4 COARSE_GAIN = vec4(COARSE_GAINS);
 const vec4 FINE_GAIN = vec4(FINE_GAINS);
+const float MESO = 0.3;
 vec4 coarse(vec3 p) { return (texture(noise_coarse, p) * 2.0 - 1.0) * COARSE_GAIN; }
 vec4 fine(vec3 p) { return (texture(noise_fine, p) * 2.0 - 1.0) * FINE_GAIN; }
 
@@ -171,14 +172,17 @@ void main() {
         // capillaries / arterioles (~1.2 mm meshes) around them: veins blue-purple, arteries red.
         float mask = smoothstep(-0.25, 0.15, A.a);
         float big = clamp(detail.y * ridge(A.g, 0.03) * mask, 0.0, 1.0);
-        float small = clamp(detail.y * 0.45 * ridge(F.a, 0.04) * smoothstep(-0.1, 0.3, A.a), 0.0, 1.0);
+        float small = clamp(detail.y * 0.6 * ridge(F.a, 0.07) * smoothstep(-0.1, 0.3, A.a), 0.0, 1.0);
         // Lobules: ~1.2 mm cells with darker borders (where |F.g| is small), finer granules.
         float cell = 1.0 - smoothstep(0.0, 0.25, abs(F.g));
         albedo *= max(1.0 + detail.x * mott - detail.z * (0.45 * cell - 0.23 * F.r), 0.05);
         albedo *= mix(vec3(1.0), vessel_rgb, big) * mix(vec3(1.0), vec3(0.85, 0.22, 0.25), small);
         float vess = max(big, small);
-        // Relief from the same fields: folds and lobules (macro), micro-relief under the wet film.
-        float h = relief.x * (A.b - 0.6 * detail.z * cell + 0.5 * vess) + relief.y * F.b;
+        // Relief from the same fields: folds and lobules (macro), the fine grain of the serosa
+        // (0.4 mm and finer, a share of the macro height: what diffuse shading shows of the
+        // surface at working distance) and the micro-relief under the wet film.
+        float grain = MESO * relief.x * smoothstep(-0.3, 0.3, A.r);  // in patches
+        float h = relief.x * (A.b - 0.6 * detail.z * cell + 0.5 * vess) + (grain + relief.y) * F.b;
         // Bump mapping on unparametrised surfaces (Mikkelsen 2010): the height's screen-space
         // derivatives tilt the normal; no tangents needed.
         vec3 dpx = dFdx(w_pos);
