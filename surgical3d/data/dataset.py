@@ -86,9 +86,10 @@ class StereoPairs(Dataset):
         names: the ``dataset`` value of each dataset's views (default: directory name).
         is_metric_scale: ``is_metric_scale`` of each dataset's views (bool or one per dataset).
         crop: "center" or "random" crop window; color_jitter: (b, c, s, h) or None (RGB only);
-            swap_prob: probability of swapping left and right; with_instances / with_confidence:
+            swap_prob: probability of swapping left and right; hflip_prob: probability of
+            mirroring the pair left-right (views.mirror_view); with_instances / with_confidence:
             add ``instance_mask`` / ``confidence`` to each view (see views.ViewOptions).
-        seed: seeds the crop, jitter, swap, bucket and mixing draws and the streaming shuffles.
+        seed: seeds the crop, jitter, swap, mirror, bucket and mixing draws and the streaming shuffles.
         on_bad_files: "error" raises ShardError naming the file (and row group); "warn" logs a
             warning and skips the file, row group or row; "skip" skips silently. Map-style
             items of a damaged row are replaced by the next readable pair; streaming drops them.
@@ -117,6 +118,7 @@ class StereoPairs(Dataset):
         crop: str = "center",
         color_jitter: tuple[float, float, float, float] | None = None,
         swap_prob: float = 0.0,
+        hflip_prob: float = 0.0,
         with_instances: bool = False,
         with_confidence: bool = False,
         seed: int = 0,
@@ -136,6 +138,8 @@ class StereoPairs(Dataset):
             raise ValueError(f"crop = {crop!r}; known: center, random")
         if not 0.0 <= swap_prob <= 1.0:
             raise ValueError(f"swap_prob = {swap_prob}: must lie in [0, 1]")
+        if not 0.0 <= hflip_prob <= 1.0:
+            raise ValueError(f"hflip_prob = {hflip_prob}: must lie in [0, 1]")
         if weights is not None and (len(weights) != len(specs) or any(w <= 0 for w in weights)):
             raise ValueError(f"weights = {list(weights)}: need one positive weight per dataset ({len(specs)})")
         metric = [is_metric_scale] * len(specs) if isinstance(is_metric_scale, bool) else list(is_metric_scale)
@@ -169,6 +173,7 @@ class StereoPairs(Dataset):
             float(swap_prob),
             with_instances,
             with_confidence,
+            float(hflip_prob),
         )
         self.shuffle, self.shuffle_buffer = bool(shuffle), int(shuffle_buffer)
         if batch_size < 1:

@@ -44,7 +44,9 @@ class ViewOptions:
     rectified pair stays rectified). color_jitter: (brightness, contrast, saturation, hue) as in
     torchvision's ColorJitter, drawn independently per view and applied to RGB only; None = off.
     swap_prob: probability that the right view becomes view 1. with_instances / with_confidence:
-    add ``instance_mask`` (H, W) int32 and ``confidence`` (H, W) float32.
+    add ``instance_mask`` (H, W) int32 and ``confidence`` (H, W) float32. hflip_prob: probability
+    that the pair is mirrored left-right (:func:`mirror_view`, both views; a mirrored scene is a
+    valid scene, seen by mirrored cameras).
     """
 
     crop: str = "center"
@@ -52,6 +54,7 @@ class ViewOptions:
     swap_prob: float = 0.0
     with_instances: bool = False
     with_confidence: bool = False
+    hflip_prob: float = 0.0
 
     def columns(self) -> list[str]:
         """The shard columns these views read."""
@@ -166,6 +169,37 @@ def rgb_u8(img) -> np.ndarray:
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
+#: The mirror x -> -x of a camera (or world) frame, as a 4 x 4 transform.
+MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+def mirror_view(view: dict[str, Any]) -> dict[str, Any]:
+    """The view of a left-right mirrored scene by a mirrored camera: every image-like array is
+    flipped along its width (column ``u`` -> ``W - 1 - u``, exact under the pixel-centre
+    convention), points have their x negated (the scene mirrored by x -> -x in view 1's frame),
+    the intrinsics become ``A K diag(-1, 1, 1)`` with ``A`` the flip of pixel columns (``cx ->
+    W - 1 - cx``, skew negated), and poses ``M T M`` with ``M = diag(-1, 1, 1, 1)`` (still
+    rigid). Applied to both views of a pair it keeps the pair exact: each view's ``pts3d`` is
+    still ``camera_pose · (depth · K⁻¹ [u, v, 1])``, and the right camera now sits on the left."""
+    import torch
+
+    W = int(view["true_shape"][1])
+    out = dict(view)
+    out["img"] = torch.flip(view["img"], dims=[-1])
+    for key in ("depthmap", "valid_mask", "sky_mask", "instance_mask", "confidence"):
+        if key in view:
+            out[key] = np.ascontiguousarray(view[key][:, ::-1])
+    pts = np.ascontiguousarray(view["pts3d"][:, ::-1])
+    pts[..., 0] *= -1.0
+    out["pts3d"] = pts
+    K = view["camera_intrinsics"].astype(np.float64)
+    flip_u = np.array([[-1.0, 0.0, W - 1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    out["camera_intrinsics"] = (flip_u @ K @ np.diag([-1.0, 1.0, 1.0])).astype(np.float32)
+    for key in ("camera_pose", "cam2world"):
+        out[key] = (MIRROR_X @ view[key].astype(np.float64) @ MIRROR_X).astype(np.float32)
+    return out
+
+
 def make_pair(
     row: dict[str, Any], resolution: tuple[int, int] | None, rng: np.random.Generator, options: ViewOptions
 ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -197,6 +231,7 @@ def make_pair(
         cr = plan_crop(W, H, out_w, out_h, mode=options.crop, rng=rng)
     swap = options.swap_prob > 0 and depth_q["right"] is not None and bool(rng.random() < options.swap_prob)
     eyes = ("right", "left") if swap else EYES
+    mirror = options.hflip_prob > 0 and bool(rng.random() < options.hflip_prob)
     first_inv = np.linalg.inv(c2w[eyes[0]])
 
     extras: dict[str, dict[str, np.ndarray | None]] = {e: {} for e in EYES}
@@ -245,5 +280,5 @@ def make_pair(
         if options.with_confidence:
             conf = extras[e]["confidence"]
             view["confidence"] = valid.astype(np.float32) if conf is None else resize_nearest(conf, cr)
-        views.append(view)
+        views.append(mirror_view(view) if mirror else view)
     return views[0], views[1]

@@ -70,6 +70,8 @@ class FinetuneConfig:
     amp: str = "auto"  # auto (bf16 on CUDA, none on CPU) | bf16 (CPU too) | none
     reset: bool = False  # start RUN over (delete its checkpoint and metrics) instead of resuming
     crop: str = "center"  # center | random: where the training crop window lies (K follows it)
+    swap_prob: float = 0.0  # probability that a training pair's right view becomes view 1
+    hflip_prob: float = 0.0  # probability that a training pair is mirrored left-right (data.views.mirror_view)
     # Sim-to-real augmentation of the training images (surgical3d.train.augment; 0 = off):
     aug_exposure_ev: float = 0.0  # exposure shift in [-ev, +ev] stops, clipped like a sensor
     aug_colour: float = 0.0  # contrast / saturation in [1-s, 1+s], white-balance gains in [1-s/4, 1+s/4]
@@ -115,6 +117,10 @@ class FinetuneConfig:
             raise OptionError("--crop", self.crop, "must be 'center' or 'random'")
         if self.norm_mode.lstrip("?") not in ("avg_dis", "avg_log1p"):
             raise OptionError("--norm-mode", self.norm_mode, "must be [?]avg_dis or [?]avg_log1p")
+        for name in ("swap_prob", "hflip_prob"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
+                raise OptionError(f"--{name.replace('_', '-')}", value, "must be a probability in [0, 1]")
         for name in ("alpha", "depth_weight"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):

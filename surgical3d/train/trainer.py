@@ -146,7 +146,16 @@ def _held_out_specs(cfg: FinetuneConfig) -> list[tuple[str, str]]:
 def _make_datasets(cfg: FinetuneConfig):
     specs: Sequence[str] | list[Sequence[str]] = cfg.data if len(cfg.data) > 1 else cfg.data[0]
     size = cfg.training_size()
-    train = StereoPairs(specs, split="train", resolution=size, weights=cfg.weights, seed=cfg.seed, crop=cfg.crop)
+    train = StereoPairs(
+        specs,
+        split="train",
+        resolution=size,
+        weights=cfg.weights,
+        seed=cfg.seed,
+        crop=cfg.crop,
+        swap_prob=cfg.swap_prob,
+        hflip_prob=cfg.hflip_prob,
+    )
     held = _held_out_specs(cfg)
     splits = {split for _, split in held}
     if not held:  # e.g. pseudo-labels only (all train): train, evaluate nothing, say so
