@@ -8,7 +8,8 @@ image's depth, and per-image mean AbsRel of the model, of the model given view 1
 it is no worse, the model does not use stereo), of the constant-median predictor and of two
 oracles: the ground truth itself averaged down to one value per 16-px token (and per 8-px cell)
 and upsampled bilinearly; and the median over images of the least-squares slope of log predicted
-on log true depth (1: the depth range is right; below 1: the prediction flattens it). The oracle says how much of the error the coarseness of the token grid
+on log true depth (1: the depth range is right; below 1: the prediction flattens it), with the
+AbsRel of the prediction stretched back to slope 1. The oracle says how much of the error the coarseness of the token grid
 forces; a model far above it is limited by what it infers, not by its output resolution.
 Figures only, no assertions.
 """
@@ -59,6 +60,7 @@ def main() -> None:
     per_image: dict[str, list[float]] = {
         "model": [],
         "model, view 2 replaced by view 1": [],
+        "model stretched to slope 1 per image": [],
         "constant median": [],
         f"ground truth at {W // 16}x{H // 16} (one value per 16-px token)": [],
         f"ground truth at {W // 8}x{H // 8} (8-px cells)": [],
@@ -96,10 +98,18 @@ def main() -> None:
             float(np.mean(np.abs(_scaled(mono, gt, ok) - gt)[ok] / gt[ok]))
         )
         lg, lp = np.log(gt[valid]), np.log(pred[valid])
-        slopes.append(float(np.polyfit(lg, lp, 1)[0]) if lg.std() > 0 else float("nan"))
+        slope = float(np.polyfit(lg, lp, 1)[0]) if lg.std() > 0 else float("nan")
+        slopes.append(slope)
+        # The prediction's log depth stretched about its median to slope 1: is flattening a bias
+        # the metric would reward undoing, or the hedge of an uncertain predictor?
+        stretched = np.exp(np.median(lp) + (lp - np.median(lp)) / slope)
+        stretched *= np.median(gt[valid]) / np.median(stretched)
+        per_image["model stretched to slope 1 per image"].append(
+            float(np.mean(np.abs(stretched - gt[valid]) / gt[valid]))
+        )
         med = np.median(gt[valid])
         per_image["constant median"].append(float(np.mean(np.abs(med - gt[valid]) / gt[valid])))
-        for name, cell in zip(list(per_image)[3:], (16, 8), strict=True):
+        for name, cell in zip(list(per_image)[4:], (16, 8), strict=True):
             small = cv2.resize(gt.astype(np.float32), (W // cell, H // cell), interpolation=cv2.INTER_AREA)
             up = cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR).astype(np.float64)
             per_image[name].append(float(np.mean(np.abs(_scaled(up, gt, valid) - gt)[valid] / gt[valid])))
