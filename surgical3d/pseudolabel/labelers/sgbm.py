@@ -84,7 +84,7 @@ def _smoothness(disp: np.ndarray, matched: np.ndarray, win: int) -> tuple[np.nda
     m = matched.astype(np.float32)
     d = disp * m
     k = (win, win)
-    n: np.ndarray = cv2.boxFilter(m, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT).astype(np.float32)
+    n = np.asarray(cv2.boxFilter(m, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT), np.float32)
     s = cv2.boxFilter(d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     s2 = cv2.boxFilter(d * d, -1, k, normalize=False, borderType=cv2.BORDER_CONSTANT)
     n1 = np.maximum(n, 1.0)
@@ -256,9 +256,10 @@ class SGBMLabeler(Labeler):
         match_x = np.arange(W, dtype=np.float32)[None, :] - dl
         dr_at = cv2.remap(dr, match_x, self._rows[(H, W)], cv2.INTER_NEAREST, borderValue=float(rmin - 1))
         checked = left_ok & (dr_at >= rmin)
+        unchecked = ~checked
         delta = dl - dr_at
         np.abs(delta, out=delta)
-        delta[~checked] = 0.0
+        delta[unchecked] = 0.0
         warped = _forward_warp(dr, right_ok)
         from_right = ~left_ok & (warped > -np.inf)
         d = np.where(left_ok, dl, warped)
@@ -266,12 +267,13 @@ class SGBMLabeler(Labeler):
         d[~matched] = 0.0
         disp = d - doffs
         good = matched & (disp > 0)
+        bad = ~good
 
         # expected disparity error² = σ² + q² + Δ², relative depth error = sqrt of it / disparity
         err2, density = _smoothness(d, good, self.opts["smooth_window"])
         err2 += delta * delta
         err2 += float(self.opts["subpixel_px"]) ** 2
-        disp[~good] = 1.0
+        disp[bad] = 1.0
         rel = np.sqrt(err2)
         rel /= disp * float(self.opts["relative_error"])
         rel += 1.0
@@ -279,12 +281,12 @@ class SGBMLabeler(Labeler):
         c_lr *= c_lr
         c_lr += 1.0
         np.divide(density, c_lr, out=c_lr)
-        c_lr[~checked] = density[~checked] * float(self.opts["unchecked_confidence"])
+        c_lr[unchecked] = density[unchecked] * float(self.opts["unchecked_confidence"])
         conf = c_lr
         conf /= rel
-        conf[~good] = 0.0
+        conf[bad] = 0.0
         depth = np.float32(fx * baseline_m) / disp
-        depth[~good] = 0.0
+        depth[bad] = 0.0
         both = checked & good
         n_both = int(np.count_nonzero(both))
         stats = {
