@@ -72,6 +72,9 @@ class FinetuneConfig:
     crop: str = "center"  # center | random: where the training crop window lies (K follows it)
     swap_prob: float = 0.0  # probability that a training pair's right view becomes view 1
     hflip_prob: float = 0.0  # probability that a training pair is mirrored left-right (data.views.mirror_view)
+    # Stereograms (surgical3d.train.stereogram): the pair repainted so that only disparity shows depth
+    stereogram_steps: int = 0  # the first N optimizer steps train on stereograms of their batches only
+    stereogram_prob: float = 0.0  # after those, the probability that a training pair is a stereogram
     # Sim-to-real augmentation of the training images (surgical3d.train.augment; 0 = off):
     aug_exposure_ev: float = 0.0  # exposure shift in [-ev, +ev] stops, clipped like a sensor
     aug_colour: float = 0.0  # contrast / saturation in [1-s, 1+s], white-balance gains in [1-s/4, 1+s/4]
@@ -117,7 +120,9 @@ class FinetuneConfig:
             raise OptionError("--crop", self.crop, "must be 'center' or 'random'")
         if self.norm_mode.lstrip("?") not in ("avg_dis", "avg_log1p"):
             raise OptionError("--norm-mode", self.norm_mode, "must be [?]avg_dis or [?]avg_log1p")
-        for name in ("swap_prob", "hflip_prob"):
+        if not (isinstance(self.stereogram_steps, int) and self.stereogram_steps >= 0):
+            raise OptionError("--stereogram-steps", self.stereogram_steps, "must be a whole number >= 0")
+        for name in ("swap_prob", "hflip_prob", "stereogram_prob"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
                 raise OptionError(f"--{name.replace('_', '-')}", value, "must be a probability in [0, 1]")

@@ -49,6 +49,8 @@ METRIC_FIELDS = ("step", "lr", "train_loss", "eval_loss", "abs_rel", "delta1", "
 RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset", "threads")
 #: Stream tag of the augmentation draws (default_rng([seed, _AUGMENT, step, micro-batch])).
 _AUGMENT = 0xA06
+#: Stream tag of the stereogram draws (default_rng([seed, _STEREOGRAM, step, micro-batch])).
+_STEREOGRAM = 0x57E
 #: The part of RUN that a run writes and ``reset`` deletes (tb/: TensorBoard event files; the
 #: training state beside a VGGT checkpoint).
 RUN_FILES = (CHECKPOINT, METRICS, RUN_CONFIG, "tb", TRAIN_STATE)
@@ -367,6 +369,23 @@ def _micro_batches(it: Iterator[Any], cfg: FinetuneConfig, family: ModelFamily, 
     return [(v1, v2, w) for (v1, v2), w in zip(micro, weights, strict=True)]
 
 
+def _stereograms(v1: dict[str, Any], v2: dict[str, Any], cfg: FinetuneConfig, step: int, micro: int) -> None:
+    """Repaint the batch's pairs as stereograms (:mod:`.stereogram`): all of them during the
+    first ``stereogram_steps`` steps, then each with probability ``stereogram_prob``; seeded by
+    (seed, step, micro-batch), so a resume repaints the same pairs."""
+    from .stereogram import stereogram_images
+
+    rng = np.random.default_rng([cfg.seed, _STEREOGRAM, step, micro])
+    batch = v1["img"].shape[0]
+    pick = np.ones(batch, bool) if step < cfg.stereogram_steps else rng.random(batch) < cfg.stereogram_prob
+    if not pick.any():
+        return
+    img1, img2 = stereogram_images(v1, v2, rng)
+    keep = torch.from_numpy(~pick).to(img1.device)[:, None, None, None]
+    v1["img"] = torch.where(keep, v1["img"], img1)
+    v2["img"] = torch.where(keep, v2["img"], img2)
+
+
 def _train(
     cfg: FinetuneConfig,
     family: ModelFamily,
@@ -406,6 +425,8 @@ def _train(
         total = 0.0
         pairs: list[str] = []
         for micro, (v1, v2, weights) in enumerate(_micro_batches(it, cfg, family, device)):
+            if step < cfg.stereogram_steps or cfg.stereogram_prob > 0:
+                _stereograms(v1, v2, cfg, step, micro)
             if augment.enabled:  # seeded by (seed, step, micro-batch): a resume draws the same
                 rng = np.random.default_rng([cfg.seed, _AUGMENT, step, micro])
                 v1["img"], v2["img"] = augment_pair(v1["img"], v2["img"], augment, rng)
