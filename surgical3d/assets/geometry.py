@@ -73,9 +73,12 @@ def smooth_field_grid(
     A = g[None, :] * ku[:, None] + phases[:, None]  # (waves, size) over columns
     B = g[None, :] * kv[:, None]  # over rows
     # sin(A + B) = sin A cos B + cos A sin B, summed over waves with the amplitudes: one
-    # (size, 2 waves) @ (2 waves, size) product (contiguous operands: 6x faster than two).
+    # (size, 2 waves) x (2 waves, size) product. einsum, not matmul: OpenBLAS splits a product
+    # this size over its threads, and with the other cores busy (llvmpipe, the encoder thread,
+    # other workers) each call then waits ~15 ms for them; einsum's single-threaded loop takes
+    # 0.5 ms at 256 (a sample draws ~34 of these fields).
     left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
-    return left @ np.concatenate([np.sin(A), np.cos(A)])
+    return np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
 
 
 def relief_field(
