@@ -112,9 +112,11 @@ float ggx(float nh, float a) {
     return a2 / (PI * d * d);
 }
 
-float smith(float nv, float nl, float r) {
+// Smith-Schlick G over the microfacet denominator 4 nv nl, the nv and nl cancelled: one division
+// instead of three per lobe (the same values to rounding).
+float vis(float nv, float nl, float r) {
     float k = (r + 1.0) * (r + 1.0) / 8.0;
-    return nv / (nv * (1.0 - k) + k) * nl / (nl * (1.0 - k) + k);
+    return 0.25 / ((nv * (1.0 - k) + k) * (nl * (1.0 - k) + k));
 }
 
 float pow5(float x) {
@@ -229,11 +231,11 @@ void main() {
         float nlp = max(nl, 0.0);
         vec3 lit = vec3(0.0);
         if (nl > 0.0) {
-            vec3 base = (1.0 - F) * diffuse * (1.0 - sw) + F * (ggx(nh, r * r) * smith(nv, nl, r) / (4.0 * nv * nl));
+            vec3 base = (1.0 - F) * diffuse * (1.0 - sw) + F * (ggx(nh, r * r) * vis(nv, nl, r));
             lit = base;
             if (coat > 0.0) {
                 float Fc = coat * (f0 + (1.0 - f0) * fv);
-                lit = base * (1.0 - Fc) + Fc * ggx(nh, cr * cr) * smith(nv, nl, cr) / (4.0 * nv * nl);
+                lit = base * (1.0 - Fc) + Fc * ggx(nh, cr * cr) * vis(nv, nl, cr);
             }
             lit *= nlp;
         }
