@@ -112,6 +112,23 @@ def main() -> None:
     losses: list[float] = []
     start = time.perf_counter()
     print(f"{vars(args)}", flush=True)
+
+    def report(step: int) -> None:
+        sg, sg_c = measure(model, held_sg, args.batch_size)
+        sg_1, _ = measure(model, held_sg, args.batch_size, same=True)
+        rd, rd_c = measure(model, held, args.batch_size)
+        rd_1, _ = measure(model, held, args.batch_size, same=True)
+        loss = np.mean(losses[-args.eval_every :]) if losses else float("nan")
+        print(
+            f"step {step}: loss {loss:.3f}  "
+            f"stereograms {sg:.3f} (constant {sg_c:.3f}, ratio {sg / sg_c:.2f}; view 1 as both {sg_1 / sg_c:.2f})  "
+            f"renders {rd:.3f} (constant {rd_c:.3f}, ratio {rd / rd_c:.2f}; view 1 as both {rd_1 / rd_c:.2f})  "
+            f"{(time.perf_counter() - start) / 60:.1f} min",
+            flush=True,
+        )
+
+    if args.steps == 0:  # measure --init as it is
+        report(0)
     for step in range(args.steps):
         if len(order) < args.batch_size:
             order += rng.permutation(n).tolist()
@@ -128,17 +145,7 @@ def main() -> None:
         opt.step()
         losses.append(float(loss.detach()))
         if (step + 1) % args.eval_every == 0 or step + 1 == args.steps:
-            sg, sg_c = measure(model, held_sg, args.batch_size)
-            sg_1, _ = measure(model, held_sg, args.batch_size, same=True)
-            rd, rd_c = measure(model, held, args.batch_size)
-            rd_1, _ = measure(model, held, args.batch_size, same=True)
-            print(
-                f"step {step + 1}: loss {np.mean(losses[-args.eval_every :]):.3f}  "
-                f"stereograms {sg:.3f} (constant {sg_c:.3f}, ratio {sg / sg_c:.2f}; view 1 as both {sg_1 / sg_c:.2f})  "
-                f"renders {rd:.3f} (constant {rd_c:.3f}, ratio {rd / rd_c:.2f}; view 1 as both {rd_1 / rd_c:.2f})  "
-                f"{(time.perf_counter() - start) / 60:.1f} min",
-                flush=True,
-            )
+            report(step + 1)
     if args.real:
         real = cached(args.real, "test", 100, (w, h))
         rl, rl_c = measure(model, real, args.batch_size)
