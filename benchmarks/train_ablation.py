@@ -31,11 +31,12 @@ from surgical3d.train.depth_term import WithDepthTerm
 from surgical3d.train.losses import ConfLoss, Regr3D, l21
 from surgical3d.train.trainer import lr_at, param_groups
 
-KEYS = ("img", "true_shape", "pts3d", "valid_mask", "depthmap", "is_metric_scale")
+KEYS = ("img", "true_shape", "pts3d", "valid_mask", "depthmap", "is_metric_scale", "camera_intrinsics")
 
 
 def cached(data: str, split: str, rows: int, resolution: tuple[int, int], first: int = 0) -> tuple[dict, dict]:
-    """Pairs ``first`` to ``first + rows`` of ``split`` as two batched view dicts (tensors only)."""
+    """Pairs ``first`` to ``first + rows`` of ``split`` as two batched view dicts (tensors only:
+    :data:`KEYS`)."""
     ds = StereoPairs(data, split=split, resolution=resolution, crop="center")
     items = [ds[i] for i in range(first, min(first + rows, len(ds)))]
     out = []
@@ -67,13 +68,17 @@ def abs_rel(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor) -> tuple[
 
 
 @torch.no_grad()
-def measure(model, views: tuple[dict, dict], batch: int) -> tuple[float, float]:
+def measure(model, views: tuple[dict, dict], batch: int, same: bool = False) -> tuple[float, float]:
+    """View-1 AbsRel of ``model`` and of the constant on ``views``; ``same``: view 1 given as both views."""
     model.eval()
     v1, v2 = views
     preds = []
     for s in range(0, len(v1["img"]), batch):
         idx = torch.arange(s, min(s + batch, len(v1["img"])))
-        r1, _ = model(take(v1, idx), take(v2, idx))
+        a, b = take(v1, idx), take(v2, idx)
+        if same:
+            b = dict(b, img=a["img"])
+        r1, _ = model(a, b)
         preds.append(r1["pts3d"][..., 2])
     model.train()
     return abs_rel(torch.cat(preds), v1["depthmap"], v1["valid_mask"])

@@ -28,46 +28,19 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_ablation import abs_rel, take
+from train_ablation import cached, measure, take
 
-from surgical3d.data import StereoPairs
 from surgical3d.model import build
 from surgical3d.train.config import FinetuneConfig
 from surgical3d.train.losses import ConfLoss, Regr3D, l21
 from surgical3d.train.stereogram import stereogram_images
 from surgical3d.train.trainer import lr_at, param_groups
 
-KEYS = ("img", "true_shape", "pts3d", "valid_mask", "depthmap", "is_metric_scale", "camera_intrinsics")
-
-
-def cached(data: str, split: str, rows: int, resolution: tuple[int, int]) -> tuple[dict, dict]:
-    ds = StereoPairs(data, split=split, resolution=resolution, crop="center")
-    items = [ds[i] for i in range(min(rows, len(ds)))]
-    return tuple(  # type: ignore[return-value]
-        {key: torch.stack([torch.as_tensor(it[k][key]) for it in items]) for key in KEYS} for k in (0, 1)
-    )
-
 
 def painted(v1: dict, v2: dict, rng: np.random.Generator) -> tuple[dict, dict]:
     a, b = dict(v1), dict(v2)
     a["img"], b["img"] = stereogram_images(v1, v2, rng)
     return a, b
-
-
-@torch.no_grad()
-def measure(model, views: tuple[dict, dict], batch: int, same: bool = False) -> tuple[float, float]:
-    model.eval()
-    v1, v2 = views
-    preds = []
-    for s in range(0, len(v1["img"]), batch):
-        idx = torch.arange(s, min(s + batch, len(v1["img"])))
-        a, b = take(v1, idx), take(v2, idx)
-        if same:
-            b = dict(b, img=a["img"])
-        r1, _ = model(a, b)
-        preds.append(r1["pts3d"][..., 2])
-    model.train()
-    return abs_rel(torch.cat(preds), v1["depthmap"], v1["valid_mask"])
 
 
 def main() -> None:
