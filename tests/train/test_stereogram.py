@@ -17,6 +17,8 @@ from surgical3d.train.stereogram import random_texture, stereogram_images
 from surgical3d.train.trainer import _stereograms, finetune
 
 W, H = 48, 32
+#: The loader keys a stereogram reads.
+KEYS = ("img", "pts3d", "valid_mask", "camera_intrinsics")
 K = np.array([[40.0, 0.0, 23.5], [0.0, 40.0, 15.5], [0.0, 0.0, 1.0]])
 
 
@@ -120,9 +122,6 @@ def test_on_loader_rows_view_2_shows_view_1_where_stereo_puts_it(planes):
             + t[:, v1_, u1] * a * c
         )
         np.testing.assert_allclose(img2[b].double().numpy()[:, ok], expected, atol=1e-4)
-
-
-KEYS = ("img", "pts3d", "valid_mask", "camera_intrinsics")
 
 
 def test_the_schedule_repaints_all_pairs_first_then_each_with_its_probability():
