@@ -36,6 +36,10 @@ class Part:
     clearcoat: float = 0.0  # weight of the wet clear-coat lobe
     clearcoat_roughness: float = 0.01
     ior: float = 1.5  # dielectric F0 = ((ior - 1) / (ior + 1))^2
+    # Pooled fluid (surgical3d.assets.fluids): per-vertex film weight (N,) in [0, 1] or None, and
+    # the film's linear colour and opacity (RGBA: clear irrigation (1, 1, 1, 0) to blood).
+    film: np.ndarray | None = None
+    film_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 0.0)
 
 
 def _waves(rng: np.random.Generator, n_waves: int, freq: tuple[float, float]):
@@ -124,8 +128,11 @@ def px_per_metre(
 
 def mesh_edges(faces: np.ndarray) -> np.ndarray:
     """(E, 2) unique undirected edges of a triangle mesh."""
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    return np.unique(e, axis=0)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1).astype(np.int64)
+    # One int64 key per edge: a 1-D unique is ~10x faster than np.unique(axis=0), same order.
+    n = int(e.max(initial=0)) + 1
+    key = np.unique(e[:, 0] * n + e[:, 1])
+    return np.stack([key // n, key % n], axis=1)
 
 
 def edge_px(vertices: np.ndarray, faces: np.ndarray, **design) -> np.ndarray:
@@ -233,19 +240,29 @@ def cube_sphere(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(uvs)
 
 
-def welded_normals(vertices: np.ndarray, faces: np.ndarray, decimals: int = 10) -> np.ndarray:
-    """Vertex normals with coincident vertices (UV seams) sharing one normal, so seams do not
-    show in the shading."""
+def weld(vertices: np.ndarray, decimals: int = 10) -> tuple[np.ndarray, np.ndarray] | None:
+    """Coincident vertices (UV seams) merged: the unique vertices (U, 3) and each vertex's index
+    into them (N,); None when no two coincide."""
     key = np.round(vertices, decimals)
     order = np.lexsort(key.T[::-1])
     ks = key[order]
     new = np.ones(len(ks), bool)
     new[1:] = np.any(ks[1:] != ks[:-1], axis=1)
     if new.all():
-        return vertex_normals(vertices, faces)
+        return None
     inv = np.empty(len(ks), np.int64)
     inv[order] = np.cumsum(new) - 1
-    return vertex_normals(ks[new], inv[faces])[inv]
+    return ks[new], inv
+
+
+def welded_normals(vertices: np.ndarray, faces: np.ndarray, decimals: int = 10) -> np.ndarray:
+    """Vertex normals with coincident vertices (UV seams) sharing one normal, so seams do not
+    show in the shading."""
+    welded = weld(vertices, decimals)
+    if welded is None:
+        return vertex_normals(vertices, faces)
+    unique, inv = welded
+    return vertex_normals(unique, inv[faces])[inv]
 
 
 def make_part(

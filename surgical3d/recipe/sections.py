@@ -316,7 +316,8 @@ class EffectsConfig:
     """``[scene.effects]``: endoscope artefacts applied to RGB only (never to depth). Pixel
     sizes are at the render's resolution. ``*_fraction`` is the share of samples that get the
     artefact (its strength is drawn for every sample and stored; 0 when off). Blood is a stain
-    on the tissue textures (the same in both eyes, no geometry)."""
+    on the tissue textures and fluid a film pooled on the tissue (both the same in both eyes, no
+    geometry)."""
 
     vignetting: Dist = Dist("uniform", (0.2, 0.5))  # edge darkening, 0 = none
     noise_std: Dist = Dist("uniform", (0.0, 0.01))  # Gaussian sensor noise, fraction of 255
@@ -327,6 +328,12 @@ class EffectsConfig:
     blood_fraction: float = 0.0
     blood_coverage: Dist = Dist("uniform", (0.02, 0.15))  # share of each tissue texture stained
     specular_bloom: Dist = Dist.constant(0.0)  # glow around saturated highlights, 0 = none
+    # Pooled fluid (surgical3d.assets.fluids): the share of samples with pools on their tissue,
+    # the share of each tissue surface under them, and how much of the fluid is blood (0: clear
+    # irrigation, 1: blood); smooth wet films in the surface's upward-facing concavities.
+    fluid_fraction: float = 0.0
+    fluid_amount: Dist = Dist("uniform", (0.03, 0.15))
+    fluid_blood: Dist = Dist("uniform", (0.0, 1.0))
     compression_fraction: float = 0.0
     compression_quality: Dist = Dist("uniform", (40.0, 90.0))  # JPEG quality of the re-encoding
     # A circular field stop (SD laparoscopes: the round image of the scope's relay optics inside
@@ -342,10 +349,18 @@ class EffectsConfig:
         check_range("scene.effects.defocus_px", self.defocus_px, 0.0, 50.0, "must lie in [0, 50]")
         check_range("scene.effects.smoke_density", self.smoke_density, 0.0, 1.0, "must lie in [0, 1]")
         check_range("scene.effects.blood_coverage", self.blood_coverage, 0.0, 1.0, "must lie in [0, 1]")
+        check_range("scene.effects.fluid_amount", self.fluid_amount, 0.0, 1.0, "must lie in [0, 1]")
+        check_range("scene.effects.fluid_blood", self.fluid_blood, 0.0, 1.0, "must lie in [0, 1]")
         check_range("scene.effects.specular_bloom", self.specular_bloom, 0.0, 5.0, "must lie in [0, 5]")
         check_range("scene.effects.compression_quality", self.compression_quality, 1.0, 100.0, "must lie in [1, 100]")
         check_range("scene.effects.field_stop_radius", self.field_stop_radius, 0.1, 1.5, "must lie in [0.1, 1.5]")
-        for name in ("smoke_fraction", "blood_fraction", "compression_fraction", "field_stop_fraction"):
+        for name in (
+            "smoke_fraction",
+            "blood_fraction",
+            "fluid_fraction",
+            "compression_fraction",
+            "field_stop_fraction",
+        ):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise RecipeError(f"scene.effects.{name}", getattr(self, name), "must lie in [0, 1]")
 

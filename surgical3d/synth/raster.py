@@ -25,6 +25,10 @@ Shading (``SURFACE_FRAG``), in linear light, for UsdPreviewSurface materials and
   derivatives bump the normal (base and coat lobes: the wet highlight breaks into sparkles); a
   subsurface term (wrap lighting on the unbumped normal, tinted) takes ``scatter`` of the
   diffuse. Depth and ids never depend on any of it;
+- pooled fluid (meshes with a ``film`` weight, :mod:`surgical3d.assets.fluids`): where the weight
+  is 1 the fluid's body colour covers ``film_color``'s opacity of the albedo, the relief is
+  levelled out and a smooth clear coat (roughness 0.05, full weight) replaces the material's;
+  colour only, like the rest;
 - the camera head: the colour is multiplied by a per-channel ``exposure`` (auto-exposure gain
   times white balance, :func:`surgical3d.synth.render.auto_exposure_gain`) before the sRGB
   encoding and its clipping; a linear float pass at low resolution is the meter.
@@ -49,6 +53,7 @@ VERT = """#version 330 core
 layout(location = 0) in vec3 position;
 layout(location = 1) in vec3 normal;
 layout(location = 2) in vec2 texcoord;
+layout(location = 3) in float film_w;
 uniform mat4 M;
 uniform mat3 N;
 uniform mat4 P;
@@ -58,6 +63,7 @@ out vec3 w_pos;
 out vec3 w_nrm;
 out vec2 uv;
 out vec3 o_pos;  // object-space position in metres: the procedural detail sticks to the object
+out float film;  // pooled fluid over the surface, 0 (dry) to 1
 invariant gl_Position;  // the depth pre-pass and the shading pass must agree bit for bit
 void main() {
     vec4 p = M * vec4(position, 1.0);
@@ -65,6 +71,7 @@ void main() {
     w_nrm = N * normal;
     uv = texcoord;
     o_pos = position * obj_scale;
+    film = film_w;
     gl_Position = P * (V * p);
 }
 """
@@ -74,6 +81,7 @@ in vec3 w_pos;
 in vec3 w_nrm;
 in vec2 uv;
 in vec3 o_pos;
+in float film;
 uniform vec3 cam_pos;
 uniform vec3 base_color;
 uniform int has_texture;
@@ -98,6 +106,7 @@ uniform vec2 scatter;         // subsurface weight, wrap
 uniform vec3 vessel_rgb;
 uniform vec3 scatter_rgb;
 uniform vec3 detail_offset;   // metres: a different patch of the noise per instance
+uniform vec4 film_color;      // pooled fluid: linear body colour, opacity (0: clear)
 uniform vec3 exposure;        // the camera head: gain times white balance, per channel
 uniform int linear_out;       // 1: write linear float colour (the auto-exposure meter)
 layout(location = 0) out vec4 out_rgb;
@@ -154,6 +163,9 @@ const mat3 ROT2 = mat3(0.36, -0.48, 0.80, 0.48, 0.84, 0.24, -0.80, 0.24, 0.55);
 void main() {
     vec3 albedo = base_color;
     if (has_texture == 1) albedo *= texture(albedo_tex, uv).rgb;
+    // Pooled fluid (0 dry, 1 under a pool): a level surface (no relief shows through), its
+    // body colour over the tissue's below (blood; irrigation is clear), a smooth coat of its own.
+    float wet = clamp(film, 0.0, 1.0);
     vec3 v = normalize(cam_pos - w_pos);
     vec3 ng = normalize(w_nrm);
     if (dot(ng, v) < 0.0) ng = -ng;  // two-sided: sheets are lit from the side they are seen
@@ -184,7 +196,8 @@ void main() {
         // (0.4 mm and finer, a share of the macro height: what diffuse shading shows of the
         // surface at working distance) and the micro-relief under the wet film.
         float grain = MESO * relief.x * smoothstep(-0.3, 0.3, A.r);  // in patches
-        float h = relief.x * (A.b - 0.6 * detail.z * cell + 0.5 * vess) + (grain + relief.y) * F.b;
+        float h = relief.x * (A.b - 0.6 * detail.z * cell + 0.5 * vess) * (1.0 - 0.7 * wet)
+                + (grain + relief.y) * F.b * (1.0 - wet);
         // Bump mapping on unparametrised surfaces (Mikkelsen 2010): the height's screen-space
         // derivatives tilt the normal; no tangents needed.
         vec3 dpx = dFdx(w_pos);
@@ -198,9 +211,13 @@ void main() {
         wrap = scatter.y;
     }
 #endif
+    float body = wet * film_color.a;
+    albedo = mix(albedo, film_color.rgb, body);
+    sw *= 1.0 - body;  // blood absorbs what the tissue would scatter back
     float nv = max(dot(n, v), 1e-3);
     float r = clamp(roughness, 0.04, 1.0);
-    float cr = clamp(coat_roughness, 0.02, 1.0);
+    float cr = mix(clamp(coat_roughness, 0.02, 1.0), 0.05, wet);
+    float cw = mix(coat, 1.0, wet);
     vec3 spec0 = mix(vec3(f0), albedo, metallic);
     vec3 diffuse = albedo * (1.0 - metallic) / PI;
     vec3 col = ambient * albedo;
@@ -233,8 +250,8 @@ void main() {
         if (nl > 0.0) {
             vec3 base = (1.0 - F) * diffuse * (1.0 - sw) + F * (ggx(nh, r * r) * vis(nv, nl, r));
             lit = base;
-            if (coat > 0.0) {
-                float Fc = coat * (f0 + (1.0 - f0) * fv);
+            if (cw > 0.0) {
+                float Fc = cw * (f0 + (1.0 - f0) * fv);
                 lit = base * (1.0 - Fc) + Fc * ggx(nh, cr * cr) * vis(nv, nl, cr);
             }
             lit *= nlp;
@@ -279,6 +296,8 @@ class DrawMaterial:
     vessel_rgb: tuple[float, float, float] = (0.55, 0.22, 0.42)
     scatter_rgb: tuple[float, float, float] = (1.0, 0.55, 0.5)
     detail_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # metres into the noise
+    # Pooled fluid's body colour (linear) and opacity, where the mesh's film weight is > 0:
+    film_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 0.0)
 
     @property
     def procedural(self) -> bool:
@@ -293,7 +312,8 @@ class DrawMaterial:
 @dataclass
 class DrawMesh:
     """Triangles in world units of metres: per-vertex ``positions``, ``normals`` (V, 3) and
-    ``uv`` (V, 2) or None, ``indices`` (T, 3) uint32, ``model`` (4, 4) object → world."""
+    ``uv`` (V, 2) or None, ``indices`` (T, 3) uint32, ``model`` (4, 4) object → world, and
+    ``film`` (V,) the pooled-fluid weight in [0, 1] or None (dry)."""
 
     positions: np.ndarray
     normals: np.ndarray
@@ -302,6 +322,7 @@ class DrawMesh:
     material: DrawMaterial
     instance_id: int
     model: np.ndarray
+    film: np.ndarray | None = None
 
 
 @dataclass
@@ -568,12 +589,13 @@ class Rasterizer:
         textures: dict[int, int] = {}
         items = []
         for m in scene.meshes:
-            bufs = GL.glGenBuffers(4)
+            bufs = GL.glGenBuffers(5)
             for buf, arr, target in (
                 (bufs[0], m.positions, GL.GL_ARRAY_BUFFER),
                 (bufs[1], m.normals, GL.GL_ARRAY_BUFFER),
                 (bufs[2], m.uv, GL.GL_ARRAY_BUFFER),
                 (bufs[3], m.indices, GL.GL_ELEMENT_ARRAY_BUFFER),
+                (bufs[4], m.film, GL.GL_ARRAY_BUFFER),
             ):
                 if arr is None:
                     continue
@@ -629,7 +651,7 @@ class Rasterizer:
 
         texs = {it["tex"] for it in items if it["tex"] is not None}
         for it in items:
-            GL.glDeleteBuffers(4, it["bufs"])
+            GL.glDeleteBuffers(5, it["bufs"])
         if texs:
             GL.glDeleteTextures(len(texs), sorted(texs))
 
@@ -719,6 +741,7 @@ class Rasterizer:
         GL.glBindVertexArray(self._vao)
         GL.glDisableVertexAttribArray(1)
         GL.glDisableVertexAttribArray(2)
+        GL.glDisableVertexAttribArray(3)
         for it in items:
             GL.glUniformMatrix4fv(loc["M"], 1, GL.GL_TRUE, it["M"])
             GL.glBindBuffer(GL.GL_ARRAY_BUFFER, it["bufs"][0])
@@ -758,10 +781,20 @@ class Rasterizer:
             if it["tex"] is not None:
                 GL.glActiveTexture(GL.GL_TEXTURE0)
                 GL.glBindTexture(GL.GL_TEXTURE_2D, it["tex"])
-            for loc, buf, size in ((0, it["bufs"][0], 3), (1, it["bufs"][1], 3), (2, it["bufs"][2], 2)):
+            GL.glUniform4f(self.loc("film_color"), *map(float, mat.film_color))
+            for loc, buf, size in (
+                (0, it["bufs"][0], 3),
+                (1, it["bufs"][1], 3),
+                (2, it["bufs"][2], 2),
+                (3, it["bufs"][4], 1),
+            ):
                 if loc == 2 and m.uv is None:
                     GL.glDisableVertexAttribArray(2)
                     GL.glVertexAttrib2f(2, 0.0, 0.0)
+                    continue
+                if loc == 3 and m.film is None:  # dry: a constant 0
+                    GL.glDisableVertexAttribArray(3)
+                    GL.glVertexAttrib1f(3, 0.0)
                     continue
                 GL.glBindBuffer(GL.GL_ARRAY_BUFFER, buf)
                 GL.glEnableVertexAttribArray(loc)

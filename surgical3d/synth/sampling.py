@@ -24,6 +24,7 @@ from ..assets import (
     hold_in_jaws,
     load_mesh,
 )
+from ..assets.fluids import film_color, pooled_film
 from ..assets.textures import SHADING_INDEX, TISSUE_ALBEDO
 from ..errors import RecipeError
 from ..recipe import UNITS_M, AssetConfig, CameraConfig, EffectsConfig, LightConfig, Recipe
@@ -141,6 +142,33 @@ def draw_effects(eff: EffectsConfig, rng: np.random.Generator) -> dict[str, floa
         "field_stop": stop,
         "field_stop_radius": stop_radius,
     }
+
+
+def draw_fluid(eff: EffectsConfig, rng: np.random.Generator) -> dict[str, float]:
+    """Pooled-fluid values (gated like the other artefacts: the same draws whether on or off)."""
+    on = float(rng.uniform() < eff.fluid_fraction)
+    amount, blood = eff.fluid_amount.sample(rng), eff.fluid_blood.sample(rng)
+    return {"fluid": on, "fluid_amount": amount * on, "fluid_blood": blood * on}
+
+
+def pool_fluid(instances: list[Instance], inst_params: list[dict], fluid: dict[str, float], rng) -> None:
+    """Films of pooled fluid on the tissue instances' parts (not on ceilings, instruments or task
+    objects), in place; each instance's record gets the share of its vertices under a pool."""
+    if fluid["fluid_amount"] <= 0:
+        return
+    rgba = film_color(fluid["fluid_blood"])
+    for inst, rec in zip(instances, inst_params, strict=True):
+        if not inst.is_tissue:
+            continue
+        under, total = 0.0, 0
+        for p in inst.parts:
+            if p.role == "ceiling" or p.metallic >= 0.5:
+                continue
+            up = (p.normals @ inst.object2world[:3, :3].T)[:, 2]
+            p.film = pooled_film(p.vertices, p.faces, p.normals, fluid["fluid_amount"], rng, up=up)
+            p.film_color = rgba
+            under, total = under + float(np.sum(p.film > 0.5)), total + len(p.film)
+        rec["fluid_pooled"] = under / max(total, 1)
 
 
 def _albedo(rng: np.random.Generator, a: AssetConfig) -> tuple[float, float, float]:
@@ -505,6 +533,11 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
             }
         )
     light["fills"] = fills
+    # Pooled fluid, from a stream of its own drawn last, so the draws before it stay as they were.
+    fluid_rng = np.random.default_rng(int(rng.integers(2**31)))
+    fluid = draw_fluid(recipe.scene.effects, fluid_rng)
+    effects.update(fluid)
+    pool_fluid(instances, inst_params, fluid, fluid_rng)
 
     sid = sample_id(recipe, index)
     cam_rec = {k: v for k, v in rig.items() if k not in ("K_left", "K_right", "T_left_right")}

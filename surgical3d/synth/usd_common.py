@@ -8,6 +8,8 @@ import numpy as np
 
 #: customData key holding a prim's instance id (the value in the ``*_instances`` images).
 INSTANCE_ID_KEY = "surgical3d:instanceId"
+#: Per-vertex film weight of pooled fluid on a mesh (surgical3d.assets.fluids), in [0, 1].
+FILM_PRIMVAR = "surgical3d:film"
 
 
 def gf_matrix(T: np.ndarray):

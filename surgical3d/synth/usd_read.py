@@ -15,7 +15,7 @@ from .. import stereo_rig
 from ..assets import triangulate
 from ..errors import AssetError
 from .raster import DrawLight, DrawMaterial, DrawMesh, DrawScene
-from .usd_common import INSTANCE_ID_KEY, blackbody_rgb
+from .usd_common import FILM_PRIMVAR, INSTANCE_ID_KEY, blackbody_rgb
 
 
 def _np(value: Any, dtype=np.float64) -> np.ndarray:
@@ -100,6 +100,7 @@ _SHADING_ATTRS = {
     "surgical3d:vesselColor": "vessel_rgb",
     "surgical3d:scatterColor": "scatter_rgb",
     "surgical3d:detailOffset": "detail_offset",
+    "surgical3d:filmColor": "film_color",
 }
 #: ... and the camera head's, on each UsdGeom.Camera → keys of a stage_cameras entry.
 _CAMERA_HEAD_ATTRS = {
@@ -206,6 +207,13 @@ def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> Draw
                 vals = _np(st.ComputeFlattened(), np.float32)
                 uv = _primvar_corners(vals, st.GetInterpolation(), idx, counts, len(pts), "st", str(prim.GetPath()))
                 uv = np.c_[uv[:, 0], 1.0 - uv[:, 1]]  # USD st has v up; texture row 0 is the top
+            film = None
+            fv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(FILM_PRIMVAR)
+            if fv and fv.HasValue():
+                vals = _np(fv.ComputeFlattened(), np.float32)
+                film = _primvar_corners(
+                    vals, fv.GetInterpolation(), idx, counts, len(pts), FILM_PRIMVAR, str(prim.GetPath())
+                )
             if mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded:
                 tris = tris[:, ::-1]
             if nrm is None:
@@ -218,7 +226,14 @@ def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> Draw
             M = scale @ _np(xcache.GetLocalToWorldTransform(prim)).T
             scene.meshes.append(
                 DrawMesh(
-                    pos, nrm, uv, tris.astype(np.uint32), _read_material(prim, texture_cache), _instance_id(prim), M
+                    pos,
+                    nrm,
+                    uv,
+                    tris.astype(np.uint32),
+                    _read_material(prim, texture_cache),
+                    _instance_id(prim),
+                    M,
+                    film,
                 )
             )
         elif (

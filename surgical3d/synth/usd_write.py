@@ -15,7 +15,7 @@ from ..errors import AssetError
 from ..recipe import Recipe
 from .records import Sample
 from .sampling import draw_sample
-from .usd_common import INSTANCE_ID_KEY, blackbody_rgb, gf_matrix
+from .usd_common import FILM_PRIMVAR, INSTANCE_ID_KEY, blackbody_rgb, gf_matrix
 
 #: Namespace of the renderer's custom attributes (procedural shading, camera head).
 NS = "surgical3d:"
@@ -79,6 +79,12 @@ def build_stage(
                 "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex
             )
             st.Set(Vt.Vec2fArray.FromNumpy(part.uv.astype(np.float32)))
+            pooled = part.film is not None and float(np.max(part.film, initial=0.0)) > 0
+            if pooled:  # pooled fluid: a per-vertex film weight, shaded by our renderer only
+                film = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar(
+                    FILM_PRIMVAR, Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.vertex
+                )
+                film.Set(Vt.FloatArray.FromNumpy(np.asarray(part.film, np.float32)))
 
             mat_name = f"{inst.prim_path.rsplit('/', 1)[1]}_{part.name}"
             mat = UsdShade.Material.Define(stage, f"/World/Looks/{mat_name}")
@@ -115,6 +121,10 @@ def build_stage(
                 shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*part.albedo))
             if part.metallic < 0.5:
                 write_shading(mat.GetPrim(), shading.get(inst.instance_id))
+            if pooled:
+                mat.GetPrim().CreateAttribute(f"{NS}filmColor", Sdf.ValueTypeNames.Float4, custom=True).Set(
+                    Gf.Vec4f(*map(float, part.film_color))
+                )
             mat.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
             UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(mat)
 

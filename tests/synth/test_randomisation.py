@@ -13,7 +13,7 @@ from helpers import ROOT
 from surgical3d import stereo_rig
 from surgical3d.errors import RecipeError
 from surgical3d.recipe import load_recipe, loads_recipe
-from surgical3d.synth import build_stage, draw_effects, draw_light, draw_rig, draw_sample, stage_cameras
+from surgical3d.synth import build_stage, draw_effects, draw_fluid, draw_light, draw_rig, draw_sample, stage_cameras
 
 FULL = ROOT / "recipes" / "surgical3d.toml"
 SMALL = ["render.width=96", "render.height=72"]
@@ -90,6 +90,11 @@ def test_rig_light_and_artefact_draws_stay_inside_and_cover_the_recipe_ranges():
     assert abs(np.mean([d["field_stop"] for d in arts]) - eff.field_stop_fraction) < 0.04
     _covered([d["field_stop_radius"] for d in arts if d["field_stop"]], *eff.field_stop_radius.bounds)
     assert all(d["field_stop_radius"] == 0 for d in arts if not d["field_stop"])
+    fluids = [draw_fluid(eff, rng) for _ in range(1000)]
+    assert abs(np.mean([d["fluid"] for d in fluids]) - eff.fluid_fraction) < 0.05
+    for key in ("fluid_amount", "fluid_blood"):
+        _covered([d[key] for d in fluids if d["fluid"]], *getattr(eff, key).bounds)
+        assert all(d[key] == 0 for d in fluids if not d["fluid"])
 
 
 def _numbers_only(obj, path=""):
@@ -183,13 +188,27 @@ def test_texture_and_blood_change_no_geometry():
     texd = loads_recipe(TINY.replace('kind = "kidney"\n', 'kind = "kidney"\nmottling = 0.9\nvessels = 0.9\n'))
     bloody = loads_recipe(TINY.replace("noise_std = 0.0", "noise_std = 0.0\nblood_fraction = 1.0"))
     shaded = loads_recipe(TINY.replace('kind = "kidney"\n', 'kind = "kidney"\ndetail = 2.0\nbump = 0.0\n'))
-    for r in (texd, bloody, shaded):
+    wet = loads_recipe(TINY.replace("noise_std = 0.0", "noise_std = 0.0\nfluid_fraction = 1.0"))
+    for r in (texd, bloody, shaded, wet):
         b = draw_sample(r, 0)
         for ia, ib in zip(a.instances, b.instances, strict=True):
             np.testing.assert_array_equal(ia.object2world, ib.object2world)
             for pa, pb in zip(ia.parts, ib.parts, strict=True):
                 np.testing.assert_array_equal(pa.vertices, pb.vertices)
         np.testing.assert_array_equal(a.cam2world_left, b.cam2world_left)
+    # Fluid is drawn last, from a stream of its own: every other drawn value stays as it was.
+    b = draw_sample(wet, 0)
+    fluid_keys = {"fluid", "fluid_amount", "fluid_blood"}
+    dry = {k: v for k, v in a.params["effects"].items() if k not in fluid_keys}
+    assert {k: v for k, v in b.params["effects"].items() if k not in fluid_keys} == dry
+    assert a.params["effects"]["fluid"] == 0.0
+    assert b.params["effects"]["fluid"] == 1.0 and b.params["effects"]["fluid_amount"] > 0
+    for ra, rb in zip(a.params["instances"], b.params["instances"], strict=True):
+        assert {k: v for k, v in rb.items() if k != "fluid_pooled"} == ra
+    assert a.params["camera"] == b.params["camera"] and a.params["light"] == b.params["light"]
+    pooled = [rb["fluid_pooled"] for rb in b.params["instances"] if "fluid_pooled" in rb]
+    assert pooled and max(pooled) > 0
+    assert all(p.film is None for i in a.instances for p in i.parts)
     kid = next(i for i in draw_sample(texd, 0).instances if i.class_name == "kidney")
     assert not np.array_equal(
         kid.parts[0].texture, next(i for i in a.instances if i.class_name == "kidney").parts[0].texture

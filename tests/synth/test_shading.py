@@ -313,3 +313,73 @@ def test_meshes_out_of_view_are_skipped_and_change_no_pixel(render_sample, monke
         np.testing.assert_array_equal(culled[eye].depth_m, full[eye].depth_m)
         np.testing.assert_array_equal(culled[eye].instances, full[eye].instances)
         assert set(np.unique(full[eye].instances)) == {0, 1, 2}
+
+
+def _pooled_plane(film_rgba, wet_half: bool, shading=SHADED):
+    """A procedurally shaded plane 5 cm in front, its x < 0 half under a pool of ``film_rgba``."""
+    part = plane_part([0, 0, -0.05], [0, 0, 1], size=0.06, n=24, albedo=(0.6, 0.25, 0.28))
+    part.clearcoat, part.clearcoat_roughness, part.ior = 0.3, 0.1, 1.4
+    if wet_half:
+        part.film = (part.vertices[:, 0] < 0).astype(np.float32)
+        part.film_color = film_rgba
+    s = make_sample([[part]], K, CAM, W=160, H=120)
+    s.K_left = s.K_right = make_K(125.0, 125.0, 79.5, 59.5)
+    s.params = {"instances": [{"id": 1, "shading": shading}]}
+    s.light.update({"offset_m": 0.0, "ambient": 0.05})
+    return s
+
+
+def test_pooled_fluid_colours_and_levels_only_its_pixels_and_changes_no_geometry(render_sample):
+    from surgical3d.assets.fluids import film_color
+
+    _, dry = render_sample(_pooled_plane(None, False))
+    _, blood = render_sample(_pooled_plane(film_color(1.0), True))
+    _, clear = render_sample(_pooled_plane(film_color(0.0), True))
+    for eye in ("left", "right"):
+        for e in (blood, clear):
+            np.testing.assert_array_equal(dry[eye].depth_m, e[eye].depth_m)
+            np.testing.assert_array_equal(dry[eye].instances, e[eye].instances)
+    # Where the pool lies in the image: each pixel's ray meets the plane z = -0.05 at world x.
+    d, b, c = (e["left"].rgb.astype(float) for e in (dry, blood, clear))
+    v, u = np.mgrid[0:120, 0:160]
+    rays = np.stack([(u - 79.5) / 125.0, (v - 59.5) / 125.0, np.ones_like(u, float)], -1) @ CAM[:3, :3].T
+    x = rays[..., 0] * (-0.05 / rays[..., 2])
+    on = dry["left"].depth_m > 0
+    wet, dry_px = on & (x < -0.002), on & (x > 0.002)
+    assert wet.sum() > 4000 and dry_px.sum() > 4000
+    # Blood darkens the pooled half, its green most (haemoglobin): in linear light; the dry half
+    # is untouched. (The head-on light's specular, the same on both, keeps the ratios moderate.)
+    bl, dl = _srgb_to_linear(b[wet]).mean(0), _srgb_to_linear(d[wet]).mean(0)
+    assert bl[1] < 0.3 * dl[1] and bl[0] / bl[1] > 1.3 * dl[0] / dl[1], (bl, dl)
+    assert np.abs(b[dry_px] - d[dry_px]).max() <= 1
+    # Clear irrigation keeps the colour but levels the relief: with relief the only fine structure
+    # (no colour detail), far less of it shows under the pool.
+    assert abs(c[wet].mean() - d[wet].mean()) < 0.15 * d[wet].mean()
+    relief_only = dict(SHADED, detail=0.0)
+    _, rd = render_sample(_pooled_plane(None, False, relief_only))
+    _, rc = render_sample(_pooled_plane(film_color(0.0), True, relief_only))
+    lap = [np.abs(laplacian(e["left"].rgb.astype(float)))[wet[1:-1, 1:-1]].mean() for e in (rd, rc)]
+    assert lap[1] < 0.6 * lap[0], lap
+
+
+def laplacian(rgb: np.ndarray) -> np.ndarray:
+    """The 4-neighbour Laplacian of the grey image, inner pixels."""
+    g = rgb @ np.array([0.2126, 0.7152, 0.0722])
+    return g[:-2, 1:-1] + g[2:, 1:-1] + g[1:-1, :-2] + g[1:-1, 2:] - 4 * g[1:-1, 1:-1]
+
+
+def test_pooled_fluid_travels_through_the_usd_stage(tmp_path):
+    from surgical3d.assets.fluids import film_color
+    from surgical3d.synth import build_stage, stage_to_scene, validate_stage
+
+    s = _pooled_plane(film_color(0.7), True)
+    part = s.instances[0].parts[0]
+    part.film = np.linspace(0, 1, len(part.vertices)).astype(np.float32)
+    stage = build_stage(s, tmp_path)
+    assert validate_stage(stage) == []
+    (mesh,) = stage_to_scene(stage).meshes
+    np.testing.assert_array_equal(mesh.film, part.film[part.faces.ravel()])  # per corner
+    np.testing.assert_allclose(mesh.material.film_color, film_color(0.7), rtol=1e-6)
+    # A dry mesh carries neither the primvar nor the colour.
+    (dry,) = stage_to_scene(build_stage(_pooled_plane(None, False), tmp_path / "dry")).meshes
+    assert dry.film is None and dry.material.film_color == (1.0, 1.0, 1.0, 0.0)
