@@ -101,7 +101,7 @@ def render_frames(recipe_path: str, n: int, size: str | None):
         ROOT / recipe_path if not Path(recipe_path).is_absolute() else recipe_path, overrides=overrides
     )
     kinds = {a.class_name: a.kind for a in recipe.scene.assets}
-    takes_gain = "gain" in inspect.signature(apply_effects).parameters
+    takes = inspect.signature(apply_effects).parameters  # older trees (--compare) lack some
     renderer = StageRenderer(recipe.render.width, recipe.render.height, backend=recipe.render.backend)
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(n):
@@ -111,7 +111,9 @@ def render_frames(recipe_path: str, n: int, size: str | None):
             t0 = time.perf_counter()
             eye = renderer.render_stage(stage, textures)["left"]
             dt = time.perf_counter() - t0
-            kw = {"gain": getattr(eye, "gain", 1.0)} if takes_gain else {}
+            kw: dict = {"gain": getattr(eye, "gain", 1.0)} if "gain" in takes else {}
+            if "depth" in takes:
+                kw["depth"] = eye.depth_m
             rgb = apply_effects(eye.rgb, eye.K, sample.effects, 0, **kw)
             tissue_ids = [
                 rec["id"] for rec in sample.params["instances"] if kinds.get(rec["class"], "") not in OBJECT_KINDS

@@ -52,6 +52,7 @@ interleaved (the other tree need not have ``--breakdown``: this script's inner c
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import os
 import subprocess
@@ -247,12 +248,16 @@ def breakdown(recipe, samples: int) -> dict[str, float]:
 
 
 def _effects(apply_effects, e, params: dict, eye: int):
-    """``apply_effects`` as the worker calls it: with the camera head's gain where the tree
-    has one (sensor noise scales with it), without in older trees."""
-    gain = getattr(e, "gain", None)
-    if gain is None:
-        return apply_effects(e.rgb, e.K, params, eye)
-    return apply_effects(e.rgb, e.K, params, eye, gain=gain)
+    """``apply_effects`` as the worker calls it: with the camera head's gain (sensor noise
+    scales with it) and the eye's depth (volumetric smoke) where the tree takes them, without
+    in older trees."""
+    takes = inspect.signature(apply_effects).parameters
+    kw: dict = {}
+    if "gain" in takes and getattr(e, "gain", None) is not None:
+        kw["gain"] = e.gain
+    if "depth" in takes:
+        kw["depth"] = e.depth_m
+    return apply_effects(e.rgb, e.K, params, eye, **kw)
 
 
 def fragments(recipe, samples: int) -> dict[str, float]:

@@ -6,8 +6,10 @@ standard deviation times the square root of the camera head's auto-exposure ``ga
 read noise amplified with the signal) and compression. Every value comes
 from the sample's ``effects`` record (missing keys mean "off"); the per-eye noise comes from its
 ``noise_seed`` and the smoke pattern from its ``smoke_seed``, so a sample's pixels depend only
-on (recipe, index). Blood is not here: it is a stain in the tissue textures (see
-:mod:`surgical3d.assets.textures`), so both eyes see it on the surface.
+on (recipe, index). Given the eye's depth, smoke is a volume in front of the surfaces (see
+:func:`smoke`). Blood and pooled fluid are not here: they are a stain in the tissue textures
+(:mod:`surgical3d.assets.textures`) and a film the renderer shades
+(:mod:`surgical3d.assets.fluids`), so both eyes see them on the surface.
 """
 
 from __future__ import annotations
@@ -161,9 +163,13 @@ def specular_bloom(rgb: np.ndarray, strength: float, threshold: float = 0.9) -> 
     return cv2.addWeighted(img, 1.0, glow, float(strength), 0.0)
 
 
-def smoke(rgb: np.ndarray, density: float, seed: int) -> np.ndarray:
+def smoke(rgb: np.ndarray, density: float, seed: int, depth: np.ndarray | None = None) -> np.ndarray:
     """Surgical smoke: a lit, uneven haze of opacity about ``density`` over the image (a low-
-    frequency pattern from ``seed``, the same in both eyes)."""
+    frequency pattern from ``seed``, the same in both eyes). With the eye's ``depth`` (m, 0: no
+    surface) the haze fills the volume in front of the surfaces: a pixel's opacity is that
+    opacity at the frame's median depth, carried to its own depth by Beer-Lambert,
+    ``1 - (1 - a)^(z / z_median)`` — an instrument in front stays clearer than the tissue behind
+    it, and each eye's haze follows its own depth."""
     if density <= 0:
         return rgb
     import cv2
@@ -173,6 +179,11 @@ def smoke(rgb: np.ndarray, density: float, seed: int) -> np.ndarray:
     H, W = rgb.shape[:2]
     field = smooth_field_grid(np.random.default_rng(seed), 64, 6, (0.5, 2.0)).astype(np.float32)
     alpha = np.clip(density * (0.65 + 0.35 * cv2.resize(field, (W, H), interpolation=cv2.INTER_LINEAR)), 0, 1)
+    if depth is not None and np.any(depth > 0):
+        z = np.asarray(depth, np.float32)
+        z = np.where(z > 0, z, z.max())  # no surface: as far as the farthest one
+        ratio = z / np.float32(np.median(z))
+        alpha = 1 - np.power(np.maximum(1 - alpha, 1e-6), ratio, dtype=np.float32)
     img = _f32(rgb)
     level = 0.3 + 0.7 * img.mean() / 255.0  # the haze is lit by the same endoscope light
     return img * (1 - alpha[..., None]) + SMOKE_RGB * level * alpha[..., None]
@@ -193,15 +204,18 @@ def compress(rgb: np.ndarray, quality: float) -> np.ndarray:
     return out[..., ::-1]
 
 
-def apply_effects(rgb: np.ndarray, K: np.ndarray, params: dict, eye: int, gain: float = 1.0) -> np.ndarray:
+def apply_effects(
+    rgb: np.ndarray, K: np.ndarray, params: dict, eye: int, gain: float = 1.0, depth: np.ndarray | None = None
+) -> np.ndarray:
     """All effects of ``params`` (the sample's ``effects`` record) on one eye's RGB (H, W, 3)
-    uint8; ``gain``: the camera head's exposure gain (:attr:`surgical3d.synth.render.EyeRender.gain`)."""
+    uint8; ``gain``: the camera head's exposure gain (:attr:`surgical3d.synth.render.EyeRender.gain`);
+    ``depth``: the eye's depth (m), which makes the smoke a volume (None: a flat haze)."""
     g = params.get
     rng = np.random.default_rng([int(g("noise_seed", 0)), eye])
     out = defocus(rgb, float(g("defocus_px", 0.0)))
     out = motion_blur(out, float(g("motion_blur_px", 0.0)), float(g("motion_blur_angle_deg", 0.0)))
     out = specular_bloom(out, float(g("specular_bloom", 0.0)))
-    out = smoke(out, float(g("smoke_density", 0.0)), int(g("smoke_seed", 0)))
+    out = smoke(out, float(g("smoke_density", 0.0)), int(g("smoke_seed", 0)), depth)
     out = vignette(out, K, float(g("vignetting", 0.0)), float(g("vignette_offset_y", 0.0)))
     out = field_stop(out, float(g("field_stop_radius", 0.0)))
     out = sensor_noise(out, float(g("noise_std", 0.0)) * math.sqrt(max(gain, 0.0)), rng)

@@ -225,6 +225,32 @@ def test_smoke_blends_toward_its_lit_colour_by_the_drawn_density(v):
     np.testing.assert_allclose(_smoke_alpha(v, 2 * d), 2 * a, atol=1e-4)
 
 
+def test_smoke_with_depth_is_a_volume_beer_lambert_from_the_median_depth():
+    v, d = 120, 0.4
+    flat = np.full((48, 64, 3), v, np.uint8)
+    a = _smoke_alpha(v, d)  # the flat haze: the opacity at the median depth
+    depth = np.full((48, 64), 0.08, np.float32)
+    np.testing.assert_allclose(effects.smoke(flat, d, 5, depth), effects.smoke(flat, d, 5), atol=1e-3)
+    # Left third at half the median depth (an instrument in front), right third at twice it.
+    depth[:, :21], depth[:, 43:] = 0.04, 0.16
+    level = 0.3 + 0.7 * v / 255.0
+    out = effects.smoke(flat, d, 5, depth).astype(np.float64)
+    got = (out - v) / (effects.SMOKE_RGB * level - v)
+    ratio = (depth / np.median(depth))[..., None]
+    np.testing.assert_allclose(got, 1 - (1 - a) ** ratio, atol=2e-4)
+    assert got[:, :21].mean() < a[:, :21].mean() and got[:, 43:].mean() > a[:, 43:].mean()
+    # No surface (depth 0) is hazed as the farthest surface (0.16 m) would be.
+    depth[:, :5] = 0.0
+    out0 = effects.smoke(flat, d, 5, depth).astype(np.float64)
+    got0 = (out0 - v) / (effects.SMOKE_RGB * level - v)
+    ratio0 = np.where(depth > 0, depth, 0.16) / np.median(np.where(depth > 0, depth, 0.16))
+    np.testing.assert_allclose(got0, 1 - (1 - a) ** ratio0[..., None], atol=2e-4)
+    rec = {"smoke_density": d, "smoke_seed": 5}
+    np.testing.assert_array_equal(
+        effects.apply_effects(flat, K, rec, 0, depth=depth), effects._to_u8(effects.smoke(flat, d, 5, depth))
+    )
+
+
 def test_smoke_is_the_same_in_both_eyes_and_follows_its_seed():
     img = _img()
     rec = {"smoke_density": 0.4, "smoke_seed": 9, "noise_std": 0.0}
