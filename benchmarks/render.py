@@ -295,6 +295,7 @@ def fragments(recipe, samples: int) -> dict[str, float]:
                     GL.glViewport(0, 0, w, h)
                     GL.glDisable(GL.GL_DEPTH_TEST)
                     GL.glDisable(GL.GL_CULL_FACE)
+                    gl._cull_state = None
                     GL.glDisable(GL.GL_MULTISAMPLE)
                     GL.glDrawBuffers(3, [GL.GL_NONE, GL.GL_NONE, GL.GL_NONE])
                     GL.glUseProgram(gl.depth_program)
@@ -303,6 +304,8 @@ def fragments(recipe, samples: int) -> dict[str, float]:
                     GL.glBindVertexArray(vao)
                     GL.glBeginQuery(GL.GL_SAMPLES_PASSED, query)
                     for it in items:
+                        if hasattr(gl, "_cull"):  # back faces of single-sided meshes, as the renderer
+                            gl._cull(it)
                         GL.glUniformMatrix4fv(loc["M"], 1, GL.GL_TRUE, it["M"])
                         GL.glBindBuffer(GL.GL_ARRAY_BUFFER, it["bufs"][0])
                         GL.glEnableVertexAttribArray(0)

@@ -459,6 +459,28 @@ def closed_and_manifold(vertices: np.ndarray, faces: np.ndarray, decimals: int =
     return bool(len(counts)) and bool(np.all(counts == 2))
 
 
+def outward_closed(vertices: np.ndarray, faces: np.ndarray, decimals: int = 9) -> bool:
+    """Whether the mesh, with coincident vertices welded, is closed and consistently wound with
+    its normals outward: every directed edge once and its reverse once, no degenerate edge, and a
+    positive signed volume. A camera outside such a mesh sees only its front faces, so a renderer
+    may cull the back ones without changing a pixel."""
+    if len(faces) == 0:
+        return False
+    welded = weld(vertices, decimals)
+    f = (faces if welded is None else welded[1][faces]).astype(np.int64)
+    a = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    b = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    if np.any(a == b):
+        return False
+    n = int(f.max()) + 1
+    key = np.sort(a * n + b)
+    if np.any(key[1:] == key[:-1]) or not np.array_equal(key, np.sort(b * n + a)):
+        return False
+    t = vertices[faces]
+    volume = float(np.einsum("ij,ij->", t[:, 0], np.cross(t[:, 1], t[:, 2]))) / 6.0
+    return volume > 0
+
+
 @dataclass(frozen=True)
 class GenOptions:
     """What a recipe sets for a generator beyond scale and material: ``deformation`` (multiplies

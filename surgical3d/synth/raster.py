@@ -7,7 +7,9 @@ correct camera-space z, no depth-buffer linearisation) and the instance id (R16U
 stay single-sampled, so they remain exact).
 
 The projection is built from the OpenCV K directly: pixel (u, v) is sampled at (u, v) in
-OpenCV coordinates, and image row 0 is framebuffer row 0, so reads need no flip.
+OpenCV coordinates, and image row 0 is framebuffer row 0, so reads need no flip. Meshes whose
+USD ``doubleSided`` is authored false (the writer's closed, outward-wound solids) have their back
+faces culled in every pass; all others are drawn two-sided, as before.
 
 Shading (``SURFACE_FRAG``), in linear light, for UsdPreviewSurface materials and UsdLux lights:
 - base lobe: Lambert diffuse ``albedo (1 - metallic) / pi`` plus a GGX specular lobe (Schlick
@@ -313,7 +315,8 @@ class DrawMaterial:
 class DrawMesh:
     """Triangles in world units of metres: per-vertex ``positions``, ``normals`` (V, 3) and
     ``uv`` (V, 2) or None, ``indices`` (T, 3) uint32, ``model`` (4, 4) object → world, and
-    ``film`` (V,) the pooled-fluid weight in [0, 1] or None (dry)."""
+    ``film`` (V,) the pooled-fluid weight in [0, 1] or None (dry); ``double_sided`` False lets the
+    rasteriser cull back faces (only for closed, outward-wound meshes seen from outside)."""
 
     positions: np.ndarray
     normals: np.ndarray
@@ -323,6 +326,7 @@ class DrawMesh:
     instance_id: int
     model: np.ndarray
     film: np.ndarray | None = None
+    double_sided: bool = True
 
 
 @dataclass
@@ -500,6 +504,7 @@ class Rasterizer:
         self._loc: dict[tuple[int, str], int] = {}
         self._depth_loc = {n: GL.glGetUniformLocation(self.depth_program, n) for n in ("M", "P", "V")}
         self._fbo: dict[tuple, tuple[int, list[int]]] = {}
+        self._cull_state: Any = None  # the front winding culling is on for; None: off
         self._layers: dict[int, list[int]] = {}  # base_layer framebuffers -> their renderbuffers
         self.renderer_string = GL.glGetString(GL.GL_RENDERER).decode(errors="replace")
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
@@ -620,6 +625,10 @@ class Rasterizer:
                     "mesh": m,
                     "bufs": bufs,
                     "tex": tex,
+                    # Single-sided meshes cull their backs. The OpenCV projection flips y, so a
+                    # counter-clockwise (outward) triangle is clockwise in the window; a mirroring
+                    # model matrix flips it back.
+                    "cull": None if m.double_sided else (GL.GL_CW if np.linalg.det(M[:3, :3]) > 0 else GL.GL_CCW),
                     "count": int(m.indices.size),
                     "M": M.astype(np.float32),
                     "N": Nm.astype(np.float32),
@@ -743,6 +752,7 @@ class Rasterizer:
         GL.glDisableVertexAttribArray(2)
         GL.glDisableVertexAttribArray(3)
         for it in items:
+            self._cull(it)
             GL.glUniformMatrix4fv(loc["M"], 1, GL.GL_TRUE, it["M"])
             GL.glBindBuffer(GL.GL_ARRAY_BUFFER, it["bufs"][0])
             GL.glEnableVertexAttribArray(0)
@@ -751,11 +761,27 @@ class Rasterizer:
             GL.glDrawElements(GL.GL_TRIANGLES, it["count"], GL.GL_UNSIGNED_INT, None)
         self._use(self.programs[True])
 
+    def _cull(self, it: dict[str, Any]) -> None:
+        """Back-face culling on for a single-sided item (its front winding), off otherwise."""
+        from OpenGL import GL
+
+        want = it.get("cull")
+        if want == self._cull_state:
+            return
+        if want is None:
+            GL.glDisable(GL.GL_CULL_FACE)
+        else:
+            GL.glEnable(GL.GL_CULL_FACE)
+            GL.glCullFace(GL.GL_BACK)
+            GL.glFrontFace(want)
+        self._cull_state = want
+
     def _draw_items(self, items: list[dict[str, Any]]) -> None:
         from OpenGL import GL
 
         GL.glBindVertexArray(self._vao)
         for it in items:
+            self._cull(it)
             m: DrawMesh = it["mesh"]
             mat = m.material
             if self.program != self.programs[mat.procedural]:
@@ -828,6 +854,7 @@ class Rasterizer:
         GL.glDepthFunc(GL.GL_LESS)
         GL.glDepthMask(GL.GL_TRUE)
         GL.glDisable(GL.GL_CULL_FACE)
+        self._cull_state = None
         GL.glDisable(GL.GL_BLEND)
         bg = np.array([*scene.background, 1.0], np.float32)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)
@@ -973,6 +1000,7 @@ class Rasterizer:
         GL.glDepthFunc(GL.GL_LESS)
         GL.glDepthMask(GL.GL_TRUE)
         GL.glDisable(GL.GL_CULL_FACE)
+        self._cull_state = None
         GL.glDisable(GL.GL_BLEND)
         fbo = self.framebuffer(width, height, 0, float_color=True)
         GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, fbo)

@@ -214,6 +214,11 @@ def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> Draw
                 film = _primvar_corners(
                     vals, fv.GetInterpolation(), idx, counts, len(pts), FILM_PRIMVAR, str(prim.GetPath())
                 )
+            # Culled only where doubleSided is authored false (our writer does so for closed,
+            # outward-wound solids); unauthored (USD's default false) stays two-sided, as meshes
+            # from elsewhere need not be wound consistently.
+            ds = mesh.GetDoubleSidedAttr()
+            double_sided = not ds.HasAuthoredValue() or bool(ds.Get())
             if mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded:
                 tris = tris[:, ::-1]
             if nrm is None:
@@ -234,6 +239,7 @@ def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> Draw
                     _instance_id(prim),
                     M,
                     film,
+                    double_sided,
                 )
             )
         elif (

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import stereo_rig
+from ..assets.geometry import outward_closed
 from ..assets.textures import SHADING_KINDS, SHADING_PROFILES
 from ..errors import AssetError
 from ..recipe import Recipe
@@ -72,6 +73,9 @@ def build_stage(
             mesh.CreateNormalsAttr(Vt.Vec3fArray.FromNumpy(part.normals.astype(np.float32)))
             mesh.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
             mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            # Single-sided where that is exact: closed, outward-wound solids (a camera outside
+            # sees only their fronts, so renderers may cull the backs); sheets stay two-sided.
+            mesh.CreateDoubleSidedAttr(not outward_closed(part.vertices, part.faces))
             mesh.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
             lo, hi = part.vertices.min(0), part.vertices.max(0)
             mesh.CreateExtentAttr([Gf.Vec3f(*map(float, lo)), Gf.Vec3f(*map(float, hi))])

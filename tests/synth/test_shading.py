@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from helpers import make_sample, plane_part, sphere_part
 
+from surgical3d.assets.geometry import cube_sphere
 from surgical3d.stereo_rig import look_at_cam2world, make_K
 from surgical3d.synth import blackbody_rgb
 
@@ -383,3 +384,57 @@ def test_pooled_fluid_travels_through_the_usd_stage(tmp_path):
     # A dry mesh carries neither the primvar nor the colour.
     (dry,) = stage_to_scene(build_stage(_pooled_plane(None, False), tmp_path / "dry")).meshes
     assert dry.film is None and dry.material.film_color == (1.0, 1.0, 1.0, 0.0)
+
+
+def test_outward_closed_tells_which_meshes_may_cull_their_backs():
+    from surgical3d.assets.geometry import outward_closed
+
+    v, f, _ = cube_sphere(8)  # seams: welded before the check
+    assert outward_closed(v, f)
+    assert not outward_closed(v, f[:, ::-1])  # wound inward: negative volume
+    assert not outward_closed(v, f[1:])  # a hole
+    assert not outward_closed(v, np.concatenate([f, f[:1]]))  # a face twice
+    flipped = f.copy()
+    flipped[0] = flipped[0, ::-1]
+    assert not outward_closed(v, flipped)  # one face wound against its neighbours
+    p = plane_part([0, 0, -0.05], [0, 0, 1], 0.1, n=4)
+    assert not outward_closed(p.vertices, p.faces)  # a sheet
+
+
+def _sphere_stage(tmp_path, centre, double_sided: bool | None):
+    """A closed sphere (outward) in a stage, its doubleSided authored as given (None: not)."""
+    from pxr import UsdGeom
+
+    from surgical3d.synth import build_stage
+
+    s = make_sample([[sphere_part(centre, 0.02)]], K, CAM, W=W, H=H)
+    stage = build_stage(s, tmp_path / str(double_sided))
+    (mesh,) = [UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert mesh.GetDoubleSidedAttr().Get() is False  # the writer found it closed and outward
+    if double_sided is None:
+        mesh.GetDoubleSidedAttr().Clear()
+    else:
+        mesh.GetDoubleSidedAttr().Set(double_sided)
+    return stage
+
+
+def test_single_sided_solids_render_the_same_pixels_and_cull_only_their_backs(renderer_factory, tmp_path):
+    from surgical3d.synth import stage_to_scene
+
+    ren = renderer_factory(W, H)
+    outside = {ds: ren.render_stage(_sphere_stage(tmp_path, [0, 0, -0.06], ds)) for ds in (False, True, None)}
+    assert [m.double_sided for m in stage_to_scene(_sphere_stage(tmp_path / "r", [0, 0, -0.06], None)).meshes] == [True]
+    for eye in ("left", "right"):
+        for ds in (True, None):
+            a, b = outside[False][eye], outside[ds][eye]
+            np.testing.assert_array_equal(a.instances, b.instances)
+            # Only where a silhouette sliver of front face snaps away in the rasteriser's fixed
+            # point does a two-sided pass show the back face beside it, a hair farther.
+            diff = a.depth_m != b.depth_m
+            assert diff.sum() <= 3, diff.sum()
+            np.testing.assert_allclose(a.depth_m, b.depth_m, rtol=5e-3)
+            assert not (a.rgb != b.rgb).any(-1)[~diff].any()
+        assert (outside[False][eye].instances == 1).mean() > 0.2
+    # From inside the sphere only its back faces face the camera: culled when single-sided.
+    inside = {ds: ren.render_stage(_sphere_stage(tmp_path / "in", [0, 0, 0], ds))["left"] for ds in (False, True)}
+    assert (inside[True].instances == 1).all() and not inside[False].instances.any()
