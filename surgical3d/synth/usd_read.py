@@ -41,6 +41,17 @@ def _primvar_corners(
     raise AssetError(prim, f"unsupported {name} interpolation {interp!r}")
 
 
+def _authored_primvar(prim, name: str, indices: np.ndarray, counts: np.ndarray, n_points: int) -> np.ndarray | None:
+    """Primvar ``name`` of a mesh prim, one float32 value per face corner; None when it has none."""
+    from pxr import UsdGeom
+
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(name)
+    if not (pv and pv.HasValue()):
+        return None
+    vals = _np(pv.ComputeFlattened(), np.float32)
+    return _primvar_corners(vals, pv.GetInterpolation(), indices, counts, n_points, name, str(prim.GetPath()))
+
+
 def _read_material(prim, texture_cache: dict[str, np.ndarray]) -> DrawMaterial:
     """The UsdPreviewSurface bound to ``prim`` (diffuseColor constant or from a UsdUVTexture,
     roughness, metallic, ior, clearcoat, clearcoatRoughness); no material gives grey."""
@@ -201,19 +212,10 @@ def stage_to_scene(stage, textures: dict[str, np.ndarray] | None = None) -> Draw
                     "normals",
                     str(prim.GetPath()),
                 )
-            uv = None
-            st = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
-            if st and st.HasValue():
-                vals = _np(st.ComputeFlattened(), np.float32)
-                uv = _primvar_corners(vals, st.GetInterpolation(), idx, counts, len(pts), "st", str(prim.GetPath()))
+            uv = _authored_primvar(prim, "st", idx, counts, len(pts))
+            if uv is not None:
                 uv = np.c_[uv[:, 0], 1.0 - uv[:, 1]]  # USD st has v up; texture row 0 is the top
-            film = None
-            fv = UsdGeom.PrimvarsAPI(prim).GetPrimvar(FILM_PRIMVAR)
-            if fv and fv.HasValue():
-                vals = _np(fv.ComputeFlattened(), np.float32)
-                film = _primvar_corners(
-                    vals, fv.GetInterpolation(), idx, counts, len(pts), FILM_PRIMVAR, str(prim.GetPath())
-                )
+            film = _authored_primvar(prim, FILM_PRIMVAR, idx, counts, len(pts))
             # Culled only where doubleSided is authored false (our writer does so for closed,
             # outward-wound solids); unauthored (USD's default false) stays two-sided, as meshes
             # from elsewhere need not be wound consistently.
