@@ -17,10 +17,13 @@ from surgical3d.recipe import load_recipe
 
 RECIPE = "surgical3d/recipes/demo_peg_pickup.toml"
 SMALL = ["render.width=64", "render.height=48"]
-# A quicker expert (about 5x fewer steps): the replay's dataset renders in a few seconds.
+# A quicker expert (about 5x fewer steps): the replay's dataset renders in a few seconds. At
+# 0.05 m/s and 10 fps the ring rose exactly 5 mm a step and met the 10 mm success height to
+# 1e-18 m, where the replay's float32 actions (1e-10 m short) succeed a step later; at 0.045 the
+# nearest lift is 1 mm from the threshold.
 FAST = [
     *SMALL,
-    "demo.speed_m_s=0.05",
+    "demo.speed_m_s=0.045",
     "demo.angular_speed_deg_s=200.0",
     "demo.jaw_speed_deg_s=400.0",
     "demo.hold_s=0.3",
