@@ -107,10 +107,12 @@ def pooled_film(
 
 def film_color(blood: float) -> tuple[float, float, float, float]:
     """The film's linear body colour and opacity (RGBA) for a fluid that is ``blood`` parts
-    blood (0: clear irrigation, 1: blood)."""
+    blood (0: clear irrigation, 1: blood): blood's colour at ``blood`` times blood's opacity.
+    Saline dilutes the blood, it does not whiten it: the shader mixes the tissue colour toward
+    blood's by the opacity, so a diluted film darkens and reddens the tissue under it and never
+    lightens it (a mix toward white over dark liver read as pale patches)."""
     b = float(np.clip(blood, 0.0, 1.0))
-    rgb = tuple(float(c) for c in (1 - b) * np.ones(3) + b * np.asarray(BLOOD_FILM_RGB))
-    return (*rgb, b * BLOOD_FILM_OPACITY)  # type: ignore[return-value]
+    return (*(float(c) for c in BLOOD_FILM_RGB), b * BLOOD_FILM_OPACITY)  # type: ignore[return-value]
 
 
 __all__ = ["BLOOD_FILM_OPACITY", "BLOOD_FILM_RGB", "concavity", "film_color", "pooled_film"]

@@ -74,7 +74,16 @@ def test_pools_form_in_the_dent_over_the_asked_share_and_nowhere_facing_down():
 
 
 def test_film_colour_runs_from_clear_irrigation_to_blood():
-    assert film_color(0.0) == (1.0, 1.0, 1.0, 0.0)
+    assert film_color(0.0)[3] == 0.0  # clear: the tissue's colour is untouched
     np.testing.assert_allclose(film_color(1.0), (*BLOOD_FILM_RGB, BLOOD_FILM_OPACITY))
     half = film_color(0.5)
-    assert half[3] == pytest.approx(BLOOD_FILM_OPACITY / 2) and half[1] == pytest.approx((1 + BLOOD_FILM_RGB[1]) / 2)
+    assert half[3] == pytest.approx(BLOOD_FILM_OPACITY / 2)
+    # The shader's mix(albedo, rgb, opacity): diluted blood over any tissue colour (from dark
+    # liver to white fat) darkens every channel and reddens it; it never lightens a channel.
+    for albedo in ((0.25, 0.06, 0.04), (0.6, 0.25, 0.3), (0.8, 0.7, 0.5), (0.9, 0.9, 0.9)):
+        a = np.asarray(albedo)
+        for b in (0.1, 0.3, 0.6, 1.0):
+            rgb, o = np.asarray(film_color(b)[:3]), film_color(b)[3]
+            mixed = a * (1 - o) + rgb * o
+            assert (mixed <= a + 1e-12).all(), (albedo, b)
+            assert mixed[0] / mixed[1] > a[0] / a[1], (albedo, b)
