@@ -114,6 +114,8 @@ def render_frames(recipe_path: str, n: int, size: str | None):
             kw: dict = {"gain": getattr(eye, "gain", 1.0)} if "gain" in takes else {}
             if "depth" in takes:
                 kw["depth"] = eye.depth_m
+            if "ids" in takes:
+                kw["ids"] = eye.instances
             rgb = apply_effects(eye.rgb, eye.K, sample.effects, 0, **kw)
             tissue_ids = [
                 rec["id"] for rec in sample.params["instances"] if kinds.get(rec["class"], "") not in OBJECT_KINDS

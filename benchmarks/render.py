@@ -257,6 +257,8 @@ def _effects(apply_effects, e, params: dict, eye: int):
         kw["gain"] = e.gain
     if "depth" in takes:
         kw["depth"] = e.depth_m
+    if "ids" in takes:
+        kw["ids"] = e.instances
     return apply_effects(e.rgb, e.K, params, eye, **kw)
 
 

@@ -134,8 +134,8 @@ class EpisodeRenderer:
         params["noise_seed"] = (int(params.get("noise_seed", 0)) + frame) % 2**31
         left, right = eyes["left"], eyes["right"]
         return (
-            apply_effects(left.rgb, left.K, params, 0, gain=left.gain, depth=left.depth_m),
-            apply_effects(right.rgb, right.K, params, 1, gain=right.gain, depth=right.depth_m),
+            apply_effects(left.rgb, left.K, params, 0, gain=left.gain, depth=left.depth_m, ids=left.instances),
+            apply_effects(right.rgb, right.K, params, 1, gain=right.gain, depth=right.depth_m, ids=right.instances),
         )
 
     def close(self) -> None:

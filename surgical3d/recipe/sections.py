@@ -334,6 +334,11 @@ class EffectsConfig:
     fluid_fraction: float = 0.0
     fluid_amount: Dist = Dist("uniform", (0.03, 0.15))
     fluid_blood: Dist = Dist("uniform", (0.0, 1.0))
+    # Contact shading (surgical3d.synth.effects.contact_shadow): where two surfaces meet (an
+    # organ resting on the bed, one cutting into another) the crease darkens, by up to
+    # ``contact_shadow`` (0 = none) over ``contact_radius_m`` around the seam; every sample.
+    contact_shadow: Dist = Dist.constant(0.0)
+    contact_radius_m: Dist = Dist("uniform", (0.001, 0.003))
     compression_fraction: float = 0.0
     compression_quality: Dist = Dist("uniform", (40.0, 90.0))  # JPEG quality of the re-encoding
     # A circular field stop (SD laparoscopes: the round image of the scope's relay optics inside
@@ -351,6 +356,8 @@ class EffectsConfig:
         check_range("scene.effects.blood_coverage", self.blood_coverage, 0.0, 1.0, "must lie in [0, 1]")
         check_range("scene.effects.fluid_amount", self.fluid_amount, 0.0, 1.0, "must lie in [0, 1]")
         check_range("scene.effects.fluid_blood", self.fluid_blood, 0.0, 1.0, "must lie in [0, 1]")
+        check_range("scene.effects.contact_shadow", self.contact_shadow, 0.0, 1.0, "must lie in [0, 1]")
+        check_range("scene.effects.contact_radius_m", self.contact_radius_m, 0.0, 0.05, "must lie in [0, 0.05]")
         check_range("scene.effects.specular_bloom", self.specular_bloom, 0.0, 5.0, "must lie in [0, 5]")
         check_range("scene.effects.compression_quality", self.compression_quality, 1.0, 100.0, "must lie in [1, 100]")
         check_range("scene.effects.field_stop_radius", self.field_stop_radius, 0.1, 1.5, "must lie in [0.1, 1.5]")

@@ -29,7 +29,16 @@ from .records import (
     sample_rng,
 )
 from .render import EyeRender, RendererError, StageRenderer, select_backend
-from .sampling import MAX_POSE_TRIES, draw_asset, draw_effects, draw_fluid, draw_light, draw_rig, draw_sample
+from .sampling import (
+    MAX_POSE_TRIES,
+    draw_asset,
+    draw_contact,
+    draw_effects,
+    draw_fluid,
+    draw_light,
+    draw_rig,
+    draw_sample,
+)
 from .templates import SCENES_DIR, known_templates, template_path
 from .usd_common import INSTANCE_ID_KEY, blackbody_rgb
 from .usd_read import stage_cameras, stage_to_scene
@@ -56,6 +65,7 @@ __all__ = [
     "check_recipe",
     "compose_to_file",
     "draw_asset",
+    "draw_contact",
     "draw_effects",
     "draw_fluid",
     "draw_light",

@@ -1,7 +1,8 @@
 """Endoscope artefacts on RGB only (never on depth, instances or cameras).
 
 ``apply_effects(rgb, K, params, eye, gain)`` applies, in the order light meets the sensor:
-defocus, motion blur, specular bloom, smoke, vignetting, the field stop, sensor noise (its
+contact shading (given the eye's depth and instance ids: the crease where two surfaces meet,
+see :func:`contact_shadow`), defocus, motion blur, specular bloom, smoke, vignetting, the field stop, sensor noise (its
 standard deviation times the square root of the camera head's auto-exposure ``gain``: shot and
 read noise amplified with the signal) and compression. Every value comes
 from the sample's ``effects`` record (missing keys mean "off"); the per-eye noise comes from its
@@ -120,6 +121,81 @@ def motion_blur(rgb: np.ndarray, length_px: float, angle_deg: float) -> np.ndarr
     return cv2.filter2D(_f32(rgb), -1, k, borderType=cv2.BORDER_REFLECT)
 
 
+#: Contact shading works on every CONTACT_STEP-th pixel (the crease is several pixels wide
+#: at 1080p; the seam is found between neighbouring samples all the same).
+CONTACT_STEP = 4
+#: Per channel, the share of the contact darkening (red less: light scattered inside tissue
+#: comes back reddened from the crease).
+CONTACT_RGB = np.array([0.75, 1.0, 1.0], np.float32)
+
+
+def contact_seams(depth: np.ndarray, ids: np.ndarray, tolerance_m: float) -> np.ndarray:
+    """(H, W) bool: pixels beside a 4-neighbour of another instance at a depth within
+    ``tolerance_m`` of theirs (both surfaces, no background): where two surfaces meet (an
+    interpenetration seam or a contact), not where one occludes another farther back."""
+    z = np.asarray(depth, np.float32)
+    seam = np.zeros(z.shape, bool)
+    for a, b in (
+        ((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+        ((slice(None, -1), slice(None)), (slice(1, None), slice(None))),
+    ):
+        za, zb, ia, ib = z[a], z[b], ids[a], ids[b]
+        pair = (ia != ib) & (ia > 0) & (ib > 0) & (za > 0) & (zb > 0) & (np.abs(za - zb) < tolerance_m)
+        seam[a] |= pair
+        seam[b] |= pair
+    return seam
+
+
+def contact_shadow(
+    rgb: np.ndarray, K: np.ndarray, depth: np.ndarray, ids: np.ndarray, strength: float, radius_m: float
+) -> np.ndarray:
+    """Darken where two surfaces meet (:func:`contact_seams`, within ``radius_m`` in depth):
+    the ambient light a crease shuts out, so that tissue resting on (or cutting into) tissue
+    shows a soft fold instead of a hard line. At a pixel whose nearest seam point is ``d`` px
+    away at depth ``z_s``, the linear colour is multiplied by
+    ``1 - strength * CONTACT_RGB * exp(-(d / w)^2) * exp(-|z - z_s| / radius_m)`` with
+    ``w = fx * radius_m / z_s`` px (the radius seen at the seam's depth); surfaces far behind
+    the seam keep their light. Evaluated on every :data:`CONTACT_STEP`-th pixel and
+    interpolated (the darkening is smooth); RGB only."""
+    if strength <= 0 or radius_m <= 0:
+        return rgb
+    import cv2
+
+    s = CONTACT_STEP
+    z = np.asarray(depth, np.float32)[::s, ::s]
+    seam = contact_seams(z, ids[::s, ::s], radius_m)
+    if not seam.any():
+        return rgb
+    # Distance to the nearest seam sample and which one it is (labels number the seam samples
+    # in raster order), for the seam's depth there.
+    dist, label = cv2.distanceTransformWithLabels(
+        (~seam).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    z_seam = z[seam][label - 1]
+    width = np.maximum(float(K[0, 0]) / s * radius_m / np.maximum(z_seam, 1e-6), 0.5)
+    occ = strength * np.exp(-((dist / width) ** 2) - np.abs(z - z_seam) / radius_m) * (z > 0)
+    # Only the window where it darkens by more than a code value in 1000 (most frames: a band).
+    rows, cols = np.nonzero((occ > 1e-3).any(1))[0], np.nonzero((occ > 1e-3).any(0))[0]
+    if not len(rows):
+        return rgb
+    r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    # sRGB-encoded pixels: a linear factor g is about g^(1 / 2.2) on the code values.
+    win = occ[r0:r1, c0:c1]
+    gain = cv2.pow(cv2.merge([np.maximum(1.0 - k * win, 0.0) for k in CONTACT_RGB]), 1 / 2.2)
+    h, w = rgb.shape[:2]
+    # Coarse sample k sits at pixel s k: pixel x of the window reads the gain at x / s (exact
+    # alignment; cv2.resize would shift it by (s - 1) / 2 px), to the frame's edge at the last one.
+    y0, x0 = s * r0, s * c0
+    y1 = h if r1 == z.shape[0] else s * (r1 - 1) + 1
+    x1 = w if c1 == z.shape[1] else s * (c1 - 1) + 1
+    to_coarse = np.array([[1.0 / s, 0.0, 0.0], [0.0, 1.0 / s, 0.0]])
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    full = cv2.warpAffine(gain, to_coarse, (x1 - x0, y1 - y0), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    out = rgb.astype(np.float32)  # a copy, also of float32 input
+    out[y0:y1, x0:x1] *= full
+    return out
+
+
 def defocus(rgb: np.ndarray, radius_px: float) -> np.ndarray:
     """A disk blur of ``radius_px`` (out of the depth of field)."""
     if radius_px < 0.5:
@@ -205,14 +281,24 @@ def compress(rgb: np.ndarray, quality: float) -> np.ndarray:
 
 
 def apply_effects(
-    rgb: np.ndarray, K: np.ndarray, params: dict, eye: int, gain: float = 1.0, depth: np.ndarray | None = None
+    rgb: np.ndarray,
+    K: np.ndarray,
+    params: dict,
+    eye: int,
+    gain: float = 1.0,
+    depth: np.ndarray | None = None,
+    ids: np.ndarray | None = None,
 ) -> np.ndarray:
     """All effects of ``params`` (the sample's ``effects`` record) on one eye's RGB (H, W, 3)
     uint8; ``gain``: the camera head's exposure gain (:attr:`surgical3d.synth.render.EyeRender.gain`);
-    ``depth``: the eye's depth (m), which makes the smoke a volume (None: a flat haze)."""
+    ``depth``: the eye's depth (m), which makes the smoke a volume (None: a flat haze);
+    ``ids``: its instance ids, which with ``depth`` give the contact shading (None: none)."""
     g = params.get
     rng = np.random.default_rng([int(g("noise_seed", 0)), eye])
-    out = defocus(rgb, float(g("defocus_px", 0.0)))
+    out = rgb
+    if depth is not None and ids is not None:
+        out = contact_shadow(out, K, depth, ids, float(g("contact_shadow", 0.0)), float(g("contact_radius_m", 0.0)))
+    out = defocus(out, float(g("defocus_px", 0.0)))
     out = motion_blur(out, float(g("motion_blur_px", 0.0)), float(g("motion_blur_angle_deg", 0.0)))
     out = specular_bloom(out, float(g("specular_bloom", 0.0)))
     out = smoke(out, float(g("smoke_density", 0.0)), int(g("smoke_seed", 0)), depth)

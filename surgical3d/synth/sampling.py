@@ -151,6 +151,11 @@ def draw_fluid(eff: EffectsConfig, rng: np.random.Generator) -> dict[str, float]
     return {"fluid": on, "fluid_amount": amount * on, "fluid_blood": blood * on}
 
 
+def draw_contact(eff: EffectsConfig, rng: np.random.Generator) -> dict[str, float]:
+    """Contact-shading values (every sample: the creases are physical, not an artefact)."""
+    return {"contact_shadow": eff.contact_shadow.sample(rng), "contact_radius_m": eff.contact_radius_m.sample(rng)}
+
+
 def pool_fluid(instances: list[Instance], inst_params: list[dict], fluid: dict[str, float], rng) -> None:
     """Films of pooled fluid on the tissue instances' parts (not on ceilings, instruments or task
     objects), in place; each instance's record gets the share of its vertices under a pool."""
@@ -538,6 +543,8 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
     fluid = draw_fluid(recipe.scene.effects, fluid_rng)
     effects.update(fluid)
     pool_fluid(instances, inst_params, fluid, fluid_rng)
+    # Contact shading, from a stream of its own drawn after that.
+    effects.update(draw_contact(recipe.scene.effects, np.random.default_rng(int(rng.integers(2**31)))))
 
     sid = sample_id(recipe, index)
     cam_rec = {k: v for k, v in rig.items() if k not in ("K_left", "K_right", "T_left_right")}

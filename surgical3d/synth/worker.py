@@ -144,7 +144,7 @@ def synthetic_row(recipe: Recipe, sample: Sample, eyes: dict[str, EyeRender]) ->
     r = recipe.render
     views = [
         EyeData(
-            rgb=apply_effects(e.rgb, e.K, sample.effects, k, gain=e.gain, depth=e.depth_m),
+            rgb=apply_effects(e.rgb, e.K, sample.effects, k, gain=e.gain, depth=e.depth_m, ids=e.instances),
             K=e.K,
             cam2world=e.cam2world,
             depth_m=e.depth_m,

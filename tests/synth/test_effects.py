@@ -336,3 +336,71 @@ def test_bloom_only_glows_around_highlights():
     out = effects.specular_bloom(img, 1.0)
     assert out[22, 36, 0] > 80 and out[0, 0, 0] == 80
     assert (out >= img - 1e-4).all()  # a glow only adds light
+
+
+def _meeting_planes(z_right: float, h=96, w=160, z_left=0.1):
+    """Two instances side by side: id 1 at depth ``z_left`` left of column 80, id 2 at
+    ``z_right`` from it on (equal depths: a seam where they meet; else one occludes the other)."""
+    depth = np.full((h, w), z_left, np.float32)
+    depth[:, 80:] = z_right
+    ids = np.ones((h, w), np.uint16)
+    ids[:, 80:] = 2
+    return depth, ids
+
+
+def test_contact_seams_are_where_two_instances_meet_not_where_one_occludes_another():
+    depth, ids = _meeting_planes(0.1)
+    seam = effects.contact_seams(depth, ids, 0.002)
+    assert seam[:, 79:81].all() and seam.sum() == 2 * depth.shape[0]
+    # A 5 cm step is an occlusion boundary; a background pixel (id 0) meets nothing.
+    assert not effects.contact_seams(*_meeting_planes(0.15), 0.002).any()
+    ids[:, 80:] = 0
+    assert not effects.contact_seams(depth, ids, 0.002).any()
+
+
+@pytest.mark.parametrize("strength, radius", [(0.5, 0.002), (0.3, 0.001)])
+def test_contact_shadow_darkens_a_gaussian_crease_of_the_radius_seen_at_the_seam(strength, radius):
+    depth, ids = _meeting_planes(0.1)
+    K1 = stereo_rig.make_K(400.0, 400.0, 79.5, 47.5)
+    rgb = np.full((*depth.shape, 3), 200, np.uint8)
+    out = effects.contact_shadow(rgb, K1, depth, ids, strength, radius)
+    assert out.shape == rgb.shape and not np.shares_memory(out, rgb)
+    lin = (out[48] / 200.0) ** 2.2  # the linear factor along a row
+    # The seam samples are the coarse columns either side of column 80 (76 and 80 with step 4):
+    # at x the darkening is strength * exp(-(d / w)^2), d the distance to the nearer one, w the
+    # radius seen at 10 cm (fx r / z), interpolated linearly between the coarse samples.
+    s, w = effects.CONTACT_STEP, 400.0 * radius / 0.1
+    coarse = np.arange(0, depth.shape[1], s)
+    d = np.minimum(np.abs(coarse - 76), np.abs(coarse - 80))
+    occ = np.interp(np.arange(depth.shape[1]), coarse, strength * np.exp(-((d / w) ** 2)))
+    for c, k in enumerate(effects.CONTACT_RGB):
+        np.testing.assert_allclose(lin[:, c], 1 - k * occ, atol=0.01)
+    assert lin[78, 1] == pytest.approx(1 - strength, abs=0.01)  # full strength at the seam
+    assert lin[0, 1] > 0.995  # far from it, untouched
+
+
+def test_contact_shadow_spares_what_lies_behind_and_is_identity_without_a_seam():
+    K1 = stereo_rig.make_K(400.0, 400.0, 79.5, 47.5)
+    rgb = np.full((96, 160, 3), 200, np.uint8)
+    # An occlusion boundary, no contact: nothing changes (the input itself comes back).
+    depth, ids = _meeting_planes(0.15)
+    assert effects.contact_shadow(rgb, K1, depth, ids, 0.5, 0.002) is rgb
+    assert effects.contact_shadow(rgb, K1, *_meeting_planes(0.1), 0.0, 0.002) is rgb
+    # Seam between ids 1 and 2 at 10 cm; a third surface 3 cm behind, right beside it in the
+    # image (rows 0-39, columns 84 on): it shares the crease's pixels, not its depth.
+    depth, ids = _meeting_planes(0.1)
+    depth[:40, 84:] = 0.13
+    ids[:40, 84:] = 3
+    out = effects.contact_shadow(rgb, K1, depth, ids, 0.5, 0.002)
+    assert (out[:36, 88:] == 200).all()
+    assert (out[60:, 80:84, 1] < 200 * 0.6 ** (1 / 2.2) + 1).all()  # the crease itself
+
+
+def test_apply_effects_shades_contacts_only_given_depth_and_ids():
+    depth, ids = _meeting_planes(0.1)
+    rgb = np.full((*depth.shape, 3), 200, np.uint8)
+    params = {"contact_shadow": 0.5, "contact_radius_m": 0.002}
+    K1 = stereo_rig.make_K(400.0, 400.0, 79.5, 47.5)
+    np.testing.assert_array_equal(effects.apply_effects(rgb, K1, params, 0, depth=depth), rgb)
+    out = effects.apply_effects(rgb, K1, params, 0, depth=depth, ids=ids)
+    assert out.dtype == np.uint8 and out[48, 80, 1] < 170 and out[48, 0, 1] == 200

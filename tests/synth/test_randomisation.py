@@ -13,7 +13,16 @@ from helpers import ROOT
 from surgical3d import stereo_rig
 from surgical3d.errors import RecipeError
 from surgical3d.recipe import load_recipe, loads_recipe
-from surgical3d.synth import build_stage, draw_effects, draw_fluid, draw_light, draw_rig, draw_sample, stage_cameras
+from surgical3d.synth import (
+    build_stage,
+    draw_contact,
+    draw_effects,
+    draw_fluid,
+    draw_light,
+    draw_rig,
+    draw_sample,
+    stage_cameras,
+)
 
 FULL = ROOT / "recipes" / "surgical3d.toml"
 SMALL = ["render.width=96", "render.height=72"]
@@ -95,6 +104,9 @@ def test_rig_light_and_artefact_draws_stay_inside_and_cover_the_recipe_ranges():
     for key in ("fluid_amount", "fluid_blood"):
         _covered([d[key] for d in fluids if d["fluid"]], *getattr(eff, key).bounds)
         assert all(d[key] == 0 for d in fluids if not d["fluid"])
+    contacts = [draw_contact(eff, rng) for _ in range(1000)]
+    for key in ("contact_shadow", "contact_radius_m"):
+        _covered([d[key] for d in contacts], *getattr(eff, key).bounds)
 
 
 def _numbers_only(obj, path=""):
@@ -206,6 +218,16 @@ def test_texture_and_blood_change_no_geometry():
     for ra, rb in zip(a.params["instances"], b.params["instances"], strict=True):
         assert {k: v for k, v in rb.items() if k != "fluid_pooled"} == ra
     assert a.params["camera"] == b.params["camera"] and a.params["light"] == b.params["light"]
+    # Contact shading likewise (drawn after the fluid): only its two values change.
+    creased = draw_sample(loads_recipe(TINY.replace("noise_std = 0.0", "noise_std = 0.0\ncontact_shadow = 0.5")), 0)
+    contact_keys = {"contact_shadow", "contact_radius_m"}
+    assert a.params["effects"]["contact_shadow"] == 0.0 and creased.params["effects"]["contact_shadow"] == 0.5
+    assert {k: v for k, v in creased.params["effects"].items() if k not in contact_keys} == {
+        k: v for k, v in a.params["effects"].items() if k not in contact_keys
+    }
+    assert {k: v for k, v in creased.params.items() if k != "effects"} == {
+        k: v for k, v in a.params.items() if k != "effects"
+    }
     pooled = [rb["fluid_pooled"] for rb in b.params["instances"] if "fluid_pooled" in rb]
     assert pooled and max(pooled) > 0
     assert all(p.film is None for i in a.instances for p in i.parts)
