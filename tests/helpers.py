@@ -119,8 +119,17 @@ def raycast_depth(
     best = np.full(len(rays), np.inf)
     tri = v_cam[faces]
     p0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    for s in range(0, len(rays), 256):
-        d = rays[s : s + 256, None, :]
+    # With every vertex in front of the camera, a ray can hit only inside the bounding box of the
+    # projected vertices (each triangle projects inside it): cast only those (small meshes).
+    todo = np.arange(len(rays))
+    if (v_cam[:, 2] > 0).all():
+        uv = v_cam[:, :2] / v_cam[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        lo, hi = np.floor(uv.min(0)) - 1, np.ceil(uv.max(0)) + 1
+        pu, pv = u.ravel(), vv.ravel()
+        todo = np.nonzero((pu >= lo[0]) & (pu <= hi[0]) & (pv >= lo[1]) & (pv <= hi[1]))[0]
+    for s in range(0, len(todo), 256):
+        idx = todo[s : s + 256]
+        d = rays[idx, None, :]
         pvec = np.cross(d, e2[None])
         det = np.sum(e1[None] * pvec, -1)
         ok = np.abs(det) > 1e-18
@@ -132,6 +141,6 @@ def raycast_depth(
         t = np.sum(e2[None] * qvec, -1) * inv
         hit = ok & (a >= 0) & (b >= 0) & (a + b <= 1) & (t > 0)
         t = np.where(hit, t, np.inf)
-        best[s : s + 256] = t.min(1)
+        best[idx] = t.min(1)
     best[~np.isfinite(best)] = 0  # ray z component is 1, so t is z-depth
     return best.reshape(H, W)
