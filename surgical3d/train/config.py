@@ -59,6 +59,8 @@ class FinetuneConfig:
     alpha: float = 0.2  # ConfLoss
     norm_mode: str = "?avg_dis"  # metric datasets keep their scale (MASt3R); avg_dis: scale-invariant (DUSt3R)
     depth_weight: float = 0.0  # weight of the scale-invariant log-depth term added to ConfLoss (train.depth_term)
+    match_weight: float = 0.0  # MASt3R's matching loss on the descriptors (train.matching; MASt3R trains with 0.075)
+    match_points: int = 1024  # ground-truth correspondences per pair for it
     freeze: str = "none"  # none | encoder (MASt3R-style) | aggregator (VGGT: train the camera, depth, point heads)
     eval_every: int = 50  # steps between held-out evaluations
     eval_batches: int = 8  # held-out batches per evaluation
@@ -126,7 +128,9 @@ class FinetuneConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
                 raise OptionError(f"--{name.replace('_', '-')}", value, "must be a probability in [0, 1]")
-        for name in ("alpha", "depth_weight"):
+        if self.match_points < 2:
+            raise OptionError("--match-points", self.match_points, "must be >= 2 (a match needs negatives)")
+        for name in ("alpha", "depth_weight", "match_weight"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise OptionError(f"--{name.replace('_', '-')}", value, "must be a finite number >= 0")

@@ -16,12 +16,13 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, OptionError
 from ..model import GeometryTransformer, build, load_checkpoint, save_checkpoint
 from ..model.checkpoint import canonicalize_state_dict
 from .config import FinetuneConfig
 from .depth_term import WithDepthTerm
 from .losses import ConfLoss, Regr3D, l21
+from .matching import ConfMatchingLoss, match_counts
 
 log = logging.getLogger(__name__)
 
@@ -99,8 +100,12 @@ class ModelFamily:
         """What each loss term of this batch averages over (from the ground truth only)."""
         raise NotImplementedError
 
-    def loss_terms(self, model, v1: dict[str, Any], v2: dict[str, Any], autocast: dict[str, Any]) -> list[Tensor]:
-        """The loss terms of a batch (scalars, each a mean over its :meth:`term_counts`); the loss is their sum."""
+    def loss_terms(
+        self, model, v1: dict[str, Any], v2: dict[str, Any], autocast: dict[str, Any], seed: int | None = None
+    ) -> list[Tensor]:
+        """The loss terms of a batch (scalars, each a mean over its :meth:`term_counts`); the loss is
+        their sum. ``seed``: for terms that draw at random (the trainer passes one per step and
+        micro-batch, so a resumed run draws the same); None: torch's global generator."""
         raise NotImplementedError
 
     def eval_batch(self, model, v1: dict[str, Any], v2: dict[str, Any], autocast: dict[str, Any]) -> EvalSums:
@@ -130,8 +135,14 @@ class GeometryFamily(ModelFamily):
         super().__init__(cfg)
         conf_loss = ConfLoss(Regr3D(l21, norm_mode=cfg.norm_mode), alpha=cfg.alpha)
         self.criterion = WithDepthTerm(conf_loss, cfg.depth_weight) if cfg.depth_weight else conf_loss
+        self.matching = ConfMatchingLoss(cfg.match_points) if cfg.match_weight > 0 else None
 
     def build(self) -> torch.nn.Module:
+        model = self._build()
+        self._check_matching(model)
+        return model
+
+    def _build(self) -> torch.nn.Module:
         cfg = self.cfg
         if not cfg.init:
             return build(cfg.preset, freeze=cfg.freeze)
@@ -154,15 +165,30 @@ class GeometryFamily(ModelFamily):
             model._apply_freeze(cfg.freeze)
         return model
 
+    def _check_matching(self, model) -> None:
+        if self.matching is not None and not model.config.local_feat_dim:
+            raise OptionError(
+                "--match-weight",
+                self.cfg.match_weight,
+                f"needs a MASt3R model with local descriptors (output_mode pts3d+desc<N>); "
+                f"this one has output_mode {model.config.output_mode!r}",
+            )
+
     def term_counts(self, v1, v2):
         m1, m2 = self.criterion.pixel_loss.reduction_masks(v1, v2)
-        return [int(m1.sum()), int(m2.sum())]
+        counts = [int(m1.sum()), int(m2.sum())]
+        if self.matching is not None:
+            counts.append(sum(match_counts(v1, v2, self.matching.n)))
+        return counts
 
-    def loss_terms(self, model, v1, v2, autocast):
+    def loss_terms(self, model, v1, v2, autocast, seed=None):
         with torch.autocast(**autocast):
             r1, r2 = model(v1, v2)
         c1, c2, _ = self.criterion.view_terms(v1, v2, r1, r2)
-        return [c1, c2]
+        if self.matching is None:
+            return [c1, c2]
+        generator = None if seed is None else torch.Generator().manual_seed(seed)
+        return [c1, c2, self.cfg.match_weight * self.matching(v1, v2, r1, r2, generator)]
 
     def eval_batch(self, model, v1, v2, autocast):
         with torch.autocast(**autocast):

@@ -49,6 +49,7 @@ METRIC_FIELDS = ("step", "lr", "train_loss", "eval_loss", "abs_rel", "delta1", "
 RESUME_FREE_FIELDS = ("out", "num_workers", "device", "reset", "threads")
 #: Stream tag of the augmentation draws (default_rng([seed, _AUGMENT, step, micro-batch])).
 _AUGMENT = 0xA06
+_MATCH = 0x3A7C  # the matching loss's draws of correspondences
 #: Stream tag of the stereogram draws (default_rng([seed, _STEREOGRAM, step, micro-batch])).
 _STEREOGRAM = 0x57E
 #: The part of RUN that a run writes and ``reset`` deletes (tb/: TensorBoard event files; the
@@ -430,7 +431,8 @@ def _train(
             if augment.enabled:  # seeded by (seed, step, micro-batch): a resume draws the same
                 rng = np.random.default_rng([cfg.seed, _AUGMENT, step, micro])
                 v1["img"], v2["img"] = augment_pair(v1["img"], v2["img"], augment, rng)
-            terms = family.loss_terms(model, v1, v2, autocast)
+            seed = int(np.random.SeedSequence([cfg.seed, _MATCH, step, micro]).generate_state(1)[0])
+            terms = family.loss_terms(model, v1, v2, autocast, seed)
             loss = sum(terms) if weights is None else sum(t * w for t, w in zip(terms, weights, strict=True))
             assert isinstance(loss, torch.Tensor)
             if not torch.isfinite(loss):

@@ -89,7 +89,7 @@ class VGGTFamily(ModelFamily):
     def term_counts(self, v1, v2):
         return term_counts(vggt_targets(v1, v2))
 
-    def loss_terms(self, model, v1, v2, autocast):
+    def loss_terms(self, model, v1, v2, autocast, seed=None):
         return loss_terms(self._predict(model, v1, v2, autocast), vggt_targets(v1, v2), self.cfg.alpha)
 
     def eval_batch(self, model, v1, v2, autocast):

@@ -7,8 +7,10 @@ import json
 import math
 
 import pytest
+import torch
 from helpers import QUICKSTART, cli
 
+from surgical3d.errors import OptionError
 from surgical3d.train.trainer import FinetuneConfig, finetune, lr_at, param_groups
 
 
@@ -268,3 +270,40 @@ def test_training_data_without_held_out_shards_trains_and_says_it_evaluates_noth
     assert [r["step"] for r in rows] == ["1", "2", "3"]
     assert all(r["abs_rel"] == "" and r["train_loss"] != "" for r in rows)
     assert (tmp_path / "run" / "checkpoint-last.pth").is_file()
+
+
+def test_matching_loss_trains_the_descriptors_and_resumes_exactly(shards, tmp_path):
+    from surgical3d.train.family import GeometryFamily
+
+    kw = {"steps": 6, "eval_every": 100, "checkpoint_every": 100, "match_weight": 0.075, "match_points": 256}
+    full = finetune(_cfg(shards, tmp_path / "full", **kw), show_progress=False)["train_losses"]
+    first = finetune(_cfg(shards, tmp_path / "cut", **kw), show_progress=False, stop_at=3)["train_losses"]
+    rest = finetune(_cfg(shards, tmp_path / "cut", **kw), show_progress=False)["train_losses"]
+    assert first + rest == full  # the correspondences drawn after a resume are the same
+    plain = finetune(
+        _cfg(shards, tmp_path / "plain", steps=6, eval_every=100, checkpoint_every=100), show_progress=False
+    )
+    assert full[0] > plain["train_losses"][0]  # the matching term is in the loss
+    # The descriptor head gets gradients from it, and from the 3D loss none.
+    from surgical3d.train.trainer import _make_datasets, family_for
+
+    cfg = _cfg(shards, tmp_path / "g", **kw).resolved()
+    train, _ = _make_datasets(cfg)
+    v1, v2 = (torch.utils.data.default_collate([train[i][k] for i in range(2)]) for k in (0, 1))
+    family = family_for(cfg)
+    model = family.build()
+    off = {"device_type": "cpu", "dtype": torch.bfloat16, "enabled": False}
+    terms = family.loss_terms(model, v1, v2, off)
+    assert len(terms) == 3 == len(family.term_counts(v1, v2))
+    local = [p for n, p in model.named_parameters() if "head_local_features" in n]
+    (terms[0] + terms[1]).backward(retain_graph=True)
+    assert local and all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in local)
+    terms[2].backward()
+    assert all(p.grad is not None for p in local) and any(float(p.grad.abs().sum()) > 0 for p in local)
+    # A DUSt3R model has no descriptors: the option is refused before training.
+    from surgical3d.model import build
+    from surgical3d.model.config import ARCH_DUST3R
+
+    dust3r = build("tiny", arch=ARCH_DUST3R, head_type="dpt", output_mode="pts3d", two_confs=False, desc_conf_mode=None)
+    with pytest.raises(OptionError, match="needs a MASt3R model with local descriptors"):
+        GeometryFamily(cfg)._check_matching(dust3r)
