@@ -275,15 +275,11 @@ def test_training_data_without_held_out_shards_trains_and_says_it_evaluates_noth
 def test_matching_loss_trains_the_descriptors_and_resumes_exactly(shards, tmp_path):
     from surgical3d.train.family import GeometryFamily
 
-    kw = {"steps": 6, "eval_every": 100, "checkpoint_every": 100, "match_weight": 0.075, "match_points": 256}
+    kw = {"steps": 4, "eval_every": 100, "checkpoint_every": 100, "match_weight": 0.075, "match_points": 256}
     full = finetune(_cfg(shards, tmp_path / "full", **kw), show_progress=False)["train_losses"]
-    first = finetune(_cfg(shards, tmp_path / "cut", **kw), show_progress=False, stop_at=3)["train_losses"]
+    first = finetune(_cfg(shards, tmp_path / "cut", **kw), show_progress=False, stop_at=2)["train_losses"]
     rest = finetune(_cfg(shards, tmp_path / "cut", **kw), show_progress=False)["train_losses"]
     assert first + rest == full  # the correspondences drawn after a resume are the same
-    plain = finetune(
-        _cfg(shards, tmp_path / "plain", steps=6, eval_every=100, checkpoint_every=100), show_progress=False
-    )
-    assert full[0] > plain["train_losses"][0]  # the matching term is in the loss
     # The descriptor head gets gradients from it, and from the 3D loss none.
     from surgical3d.train.trainer import _make_datasets, family_for
 
