@@ -31,11 +31,14 @@ TEMPERATURE = 0.05
 CONF_ALPHA = 10.0
 #: A projected point is visible in view 2 when view 2's depth there is within this fraction of it.
 VISIBLE_REL = 0.01
+_GT_KEYS = ("pts3d", "camera_pose", "camera_intrinsics", "depthmap", "valid_mask")
 
 
 def visible_matches(v1: dict, v2: dict) -> tuple[Tensor, Tensor]:
     """(B, H*W) bool: view 1's pixels whose point lands on a pixel of view 2 that sees it, and
-    (B, H*W) long: that pixel's flat index in view 2's grid (meaningless where not visible)."""
+    (B, H*W) long: that pixel's flat index in view 2's grid (meaningless where not visible); on
+    the CPU whatever the views' device."""
+    v1, v2 = ({k: v[k].detach().cpu() for k in _GT_KEYS} for v in (v1, v2))  # ground truth, on the CPU
     pts = v1["pts3d"].double()  # (B, H, W, 3) in view 1's frame
     B = pts.shape[0]
     pose = v2["camera_pose"].double()  # (B, 4, 4): view 2's camera -> view 1's frame
