@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..assets.instruments import build_tool
-from ..synth.effects import apply_effects
+from ..synth.effects import apply_effects_to_eye
 from ..synth.raster import DrawMesh, DrawScene
 from ..synth.records import Sample
 from ..synth.render import EyeRender, StageRenderer
@@ -134,8 +134,8 @@ class EpisodeRenderer:
         params["noise_seed"] = (int(params.get("noise_seed", 0)) + frame) % 2**31
         left, right = eyes["left"], eyes["right"]
         return (
-            apply_effects(left.rgb, left.K, params, 0, gain=left.gain, depth=left.depth_m, ids=left.instances),
-            apply_effects(right.rgb, right.K, params, 1, gain=right.gain, depth=right.depth_m, ids=right.instances),
+            apply_effects_to_eye(left, params, 0),
+            apply_effects_to_eye(right, params, 1),
         )
 
     def close(self) -> None:

@@ -309,6 +309,12 @@ def apply_effects(
     return _to_u8(out)
 
 
+def apply_effects_to_eye(eye, params: dict, index: int) -> np.ndarray:
+    """:func:`apply_effects` on an :class:`surgical3d.synth.render.EyeRender` (eye ``index``, 0
+    left / 1 right), with everything of it the effects use: its gain, depth and instance ids."""
+    return apply_effects(eye.rgb, eye.K, params, index, gain=eye.gain, depth=eye.depth_m, ids=eye.instances)
+
+
 def _to_u8(img: np.ndarray) -> np.ndarray:
     """Round and saturate to uint8 (each effect leaves float32 unclipped for the next)."""
     if img.dtype == np.uint8:

@@ -33,7 +33,7 @@ from ..dataset import (
     write_shard,
 )
 from ..recipe import Recipe
-from .effects import apply_effects
+from .effects import apply_effects_to_eye
 from .plan import ShardPlan, manifest_entry
 from .records import Sample
 from .render import EyeRender, StageRenderer, select_backend
@@ -144,7 +144,7 @@ def synthetic_row(recipe: Recipe, sample: Sample, eyes: dict[str, EyeRender]) ->
     r = recipe.render
     views = [
         EyeData(
-            rgb=apply_effects(e.rgb, e.K, sample.effects, k, gain=e.gain, depth=e.depth_m, ids=e.instances),
+            rgb=apply_effects_to_eye(e, sample.effects, k),
             K=e.K,
             cam2world=e.cam2world,
             depth_m=e.depth_m,

@@ -26,6 +26,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from .projection import project
+
 #: InfoNCE temperature and ConfMatchingLoss alpha of MASt3R's training command.
 TEMPERATURE = 0.05
 CONF_ALPHA = 10.0
@@ -44,14 +46,11 @@ def visible_matches(v1: dict, v2: dict) -> tuple[Tensor, Tensor]:
     pose = v2["camera_pose"].double()  # (B, 4, 4): view 2's camera -> view 1's frame
     R, t = pose[:, :3, :3], pose[:, :3, 3]
     x2 = torch.einsum("bji,bhwj->bhwi", R, pts - t[:, None, None, :])  # R^T (X - t)
-    K2 = v2["camera_intrinsics"].double()
     z = x2[..., 2]
-    safe = torch.where(z > 0, z, torch.ones_like(z))
-    u = K2[:, 0, 0, None, None] * x2[..., 0] / safe + K2[:, 0, 2, None, None]
-    v = K2[:, 1, 1, None, None] * x2[..., 1] / safe + K2[:, 1, 2, None, None]
+    u, v, ahead = project(x2, v2["camera_intrinsics"])
     ui, vi = torch.round(u).long(), torch.round(v).long()
     H2, W2 = v2["depthmap"].shape[1:3]
-    inside = (z > 0) & (ui >= 0) & (ui < W2) & (vi >= 0) & (vi < H2) & v1["valid_mask"].bool()
+    inside = ahead & (ui >= 0) & (ui < W2) & (vi >= 0) & (vi < H2) & v1["valid_mask"].bool()
     flat2 = (vi.clamp(0, H2 - 1) * W2 + ui.clamp(0, W2 - 1)).reshape(B, -1)
     d2 = v2["depthmap"].double().reshape(B, -1).gather(1, flat2)
     ok2 = v2["valid_mask"].bool().reshape(B, -1).gather(1, flat2)

@@ -52,19 +52,15 @@ def stereogram_images(v1: dict[str, Any], v2: dict[str, Any], rng: np.random.Gen
     import torch
     import torch.nn.functional as F
 
+    from .projection import project
+
     img = v1["img"]
     batch, _, height, width = img.shape
     tex1 = random_texture(batch, height, width, rng).to(img)
     tex2 = random_texture(batch, height, width, rng).to(img)  # where view 1 sees nothing of it
-    K = v1["camera_intrinsics"].to(torch.float64)
-    pts = v2["pts3d"].to(torch.float64)
-    z = pts[..., 2]
-    ahead = z > 1e-9
-    z = torch.where(ahead, z, torch.ones_like(z))
+    u, v, ahead = project(v2["pts3d"], v1["camera_intrinsics"])
     # Pixel-centre convention: pixel (u, v) covers [u - 0.5, u + 0.5]; grid_sample's -1 / +1 are
     # the outer edges of the image with align_corners=False.
-    u = K[:, 0, 0, None, None] * pts[..., 0] / z + K[:, 0, 1, None, None] * pts[..., 1] / z + K[:, 0, 2, None, None]
-    v = K[:, 1, 1, None, None] * pts[..., 1] / z + K[:, 1, 2, None, None]
     grid = torch.stack([(u + 0.5) / width * 2 - 1, (v + 0.5) / height * 2 - 1], dim=-1)
     seen = v2["valid_mask"].bool() & ahead & (grid.abs() <= 1).all(dim=-1)
     warped = F.grid_sample(tex1, grid.to(img.dtype), mode="bilinear", padding_mode="border", align_corners=False)
