@@ -343,13 +343,12 @@ def tube(
     ring = np.cos(phi)[None, :, None] * side[:, None, :] + np.sin(phi)[None, :, None] * nrm[:, None, :]
     v = (center[:, None, :] + rr[..., None] * ring).reshape(-1, 3)
     idx = np.arange(n * n_ring).reshape(n, n_ring)
-    rows = [(idx[i], idx[i + 1]) for i in range(n - 1)]
-    if loop:
-        rows.append((idx[-1], idx[0]))
-    faces = []
-    for a, c in rows:
-        b, d = np.roll(a, -1), np.roll(c, -1)
-        faces += [np.stack([a, c, b], -1), np.stack([b, c, d], -1)]
+    # Ring i to ring i + 1 (and the last to the first for a loop): per ring pair, the triangles
+    # (a, c, b) around the ring, then (b, c, d).
+    a = idx if loop else idx[:-1]
+    c = np.roll(idx, -1, axis=0)[: len(a)]
+    b, d = np.roll(a, -1, axis=1), np.roll(c, -1, axis=1)
+    faces = [np.stack([np.stack([a, c, b], -1), np.stack([b, c, d], -1)], 1).reshape(-1, 3)]
     uv = np.stack([np.repeat(t, n_ring), np.tile(phi / (2 * math.pi), n)], -1)
     if caps and not loop:
         c0, c1 = n * n_ring, n * n_ring + 1

@@ -43,19 +43,23 @@ def zbuffer(tri_world: np.ndarray, cam2world: np.ndarray, K: np.ndarray, W: int,
     if len(tri_world) == 0:
         return depth
     w2c = np.linalg.inv(cam2world)
-    pc = tri_world @ w2c[:3, :3].T + w2c[:3, 3]
+    # One (3T, 3) product: numpy runs a stacked (T, 3, 3) one as T small ones.
+    pc = (tri_world.reshape(-1, 3) @ w2c[:3, :3].T).reshape(tri_world.shape) + w2c[:3, 3]
     z = pc[..., 2]
-    pc = pc[(z > 1e-4).all(1)]
+    pc = pc[(z[:, 0] > 1e-4) & (z[:, 1] > 1e-4) & (z[:, 2] > 1e-4)]
     if len(pc) == 0:
         return depth
     z = pc[..., 2]
     u = K[0, 0] * pc[..., 0] / z + K[0, 2]
     v = K[1, 1] * pc[..., 1] / z + K[1, 2]
-    u0 = np.ceil(u.min(1)).clip(0, W - 1).astype(np.int64)
-    u1 = np.floor(u.max(1)).clip(-1, W - 1).astype(np.int64)
-    v0 = np.ceil(v.min(1)).clip(0, H - 1).astype(np.int64)
-    v1 = np.floor(v.max(1)).clip(-1, H - 1).astype(np.int64)
-    ok = (u1 >= u0) & (v1 >= v0) & (u.max(1) >= 0) & (v.max(1) >= 0) & (u.min(1) <= W - 1) & (v.min(1) <= H - 1)
+    # Extremes over the three corners (pairwise: numpy's reductions over an axis of 3 are slow).
+    u_lo, u_hi = np.minimum(np.minimum(u[:, 0], u[:, 1]), u[:, 2]), np.maximum(np.maximum(u[:, 0], u[:, 1]), u[:, 2])
+    v_lo, v_hi = np.minimum(np.minimum(v[:, 0], v[:, 1]), v[:, 2]), np.maximum(np.maximum(v[:, 0], v[:, 1]), v[:, 2])
+    u0 = np.ceil(u_lo).clip(0, W - 1).astype(np.int64)
+    u1 = np.floor(u_hi).clip(-1, W - 1).astype(np.int64)
+    v0 = np.ceil(v_lo).clip(0, H - 1).astype(np.int64)
+    v1 = np.floor(v_hi).clip(-1, H - 1).astype(np.int64)
+    ok = (u1 >= u0) & (v1 >= v0) & (u_hi >= 0) & (v_hi >= 0) & (u_lo <= W - 1) & (v_lo <= H - 1)
     u, v, z, u0, v0 = u[ok], v[ok], z[ok], u0[ok], v0[ok]
     nu, nv = (u1[ok] - u0 + 1), (v1[ok] - v0 + 1)
     n = nu * nv
@@ -94,26 +98,52 @@ def view_fractions(tissue_depth: np.ndarray, tool_depth: np.ndarray) -> tuple[fl
     return float(tissue.mean()), float(tool.mean())
 
 
+class TissueIndex:
+    """What :func:`inside_tissue` reads of each tissue instance, taken once for instances that
+    stay put while many points are checked (a sample's camera poses): the world vertices of
+    floors and ceilings, the bounding box of solid organs."""
+
+    def __init__(self, instances: list[Instance]):
+        self.sheets: list[tuple[str, str, np.ndarray]] = []  # class, role, world vertices
+        self.solids: list[tuple[str, np.ndarray, np.ndarray]] = []  # class, box min, box max
+        self.order: list[tuple[bool, int]] = []  # (is a sheet, index): the instances' order
+        for inst in instances:
+            if not inst.is_tissue:
+                continue
+            v = world_vertices(inst)
+            role = inst.parts[0].role
+            if role in ("floor", "ceiling"):
+                self.order.append((True, len(self.sheets)))
+                self.sheets.append((inst.class_name, role, v))
+            else:
+                self.order.append((False, len(self.solids)))
+                self.solids.append((inst.class_name, v.min(0), v.max(0)))
+
+    def inside(self, point: np.ndarray, margin: float, ceilings: bool = True) -> str | None:
+        """:func:`inside_tissue` of ``point`` against the indexed instances."""
+        for is_sheet, k in self.order:
+            if is_sheet:
+                name, role, v = self.sheets[k]
+                if not ceilings and role == "ceiling":
+                    continue
+                near = np.sum((v[:, :2] - point[:2]) ** 2, axis=1) < 0.01**2
+                if not near.any():
+                    continue
+                if role == "floor" and point[2] < v[near, 2].max() + margin:
+                    return f"below_{name}"
+                if role == "ceiling" and point[2] > v[near, 2].min() - margin:
+                    return f"above_{name}"
+                continue
+            name, lo, hi = self.solids[k]
+            if np.all(point > lo - margin) and np.all(point < hi + margin):
+                return f"inside_{name}"
+        return None
+
+
 def inside_tissue(point: np.ndarray, instances: list[Instance], margin: float, ceilings: bool = True) -> str | None:
     """Why ``point`` cannot hold the lens (inside or too near tissue), or None. Solid organs
     use their bounding box grown by ``margin``; floors must lie below the point and ceilings
     above it (by ``margin``) at its (x, y); ``ceilings=False`` skips the latter (the scope
-    shaft passes through the abdominal wall at its trocar)."""
-    for inst in instances:
-        if not inst.is_tissue or (not ceilings and inst.parts[0].role == "ceiling"):
-            continue
-        v = world_vertices(inst)
-        role = inst.parts[0].role
-        if role in ("floor", "ceiling"):
-            near = np.sum((v[:, :2] - point[:2]) ** 2, axis=1) < 0.01**2
-            if not near.any():
-                continue
-            if role == "floor" and point[2] < v[near, 2].max() + margin:
-                return f"below_{inst.class_name}"
-            if role == "ceiling" and point[2] > v[near, 2].min() - margin:
-                return f"above_{inst.class_name}"
-            continue
-        lo, hi = v.min(0) - margin, v.max(0) + margin
-        if np.all(point > lo) and np.all(point < hi):
-            return f"inside_{inst.class_name}"
-    return None
+    shaft passes through the abdominal wall at its trocar). For many points against the same
+    instances, build a :class:`TissueIndex` once."""
+    return TissueIndex(instances).inside(point, margin, ceilings)

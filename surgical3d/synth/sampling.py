@@ -9,6 +9,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from .. import stereo_rig
@@ -275,29 +276,47 @@ def _floor_height(floor: Instance | None, xy: np.ndarray, floor_v: np.ndarray | 
     return float(v[np.argmin(np.sum((v[:, :2] - xy) ** 2, axis=1)), 2])
 
 
-def _footprint(inst: Instance) -> tuple[np.ndarray, float]:
-    """Centre (x, y) and radius of the circle around an instance's vertices seen from above."""
-    v = coverage.world_vertices(inst)[:, :2]
-    c = (v.min(0) + v.max(0)) / 2
-    return c, float(np.linalg.norm(v - c, axis=1).max())
+def _footprint(inst: Instance, hull: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """Centre (x, y) and radius of the circle around an instance's vertices seen from above.
+    ``hull``: object-frame vertices (K, 3) whose (x, y) convex hull is that of all of them
+    (:func:`_hull_vertices`), for an ``object2world`` that turns about z only: the extremes and
+    the farthest point lie on the hull, so the circle is the same from far fewer points."""
+    v = coverage.world_vertices(inst) if hull is None else stereo_rig.transform(inst.object2world, hull)
+    c = (v[:, :2].min(0) + v[:, :2].max(0)) / 2
+    return c, float(np.linalg.norm(v[:, :2] - c, axis=1).max())
+
+
+def _hull_vertices(inst: Instance) -> np.ndarray:
+    """The object-frame vertices of ``inst`` on the convex hull of their (x, y) (found in float32,
+    then taken in float64)."""
+    v = np.concatenate([p.vertices for p in inst.parts])
+    idx = cv2.convexHull(v[:, :2].astype(np.float32), returnPoints=False)
+    return v[idx.ravel()]
 
 
 def _rest_on_floor(
-    inst: Instance, a: AssetConfig, rng: np.random.Generator, floor: Instance | None, placed: list[Instance]
+    inst: Instance,
+    a: AssetConfig,
+    rng: np.random.Generator,
+    floor: Instance | None,
+    others: list[tuple[np.ndarray, float]],
+    floor_v: np.ndarray | None = None,
 ) -> np.ndarray:
     """object2world of an organ resting on the floor at a random spot and heading, preferring
-    spots where its footprint overlaps the organs already placed by at most 35 % of the smaller
-    radius (organs lie side by side; interpenetrating ones make slivers no real view shows)."""
-    others = [_footprint(p) for p in placed]
-    floor_v = coverage.world_vertices(floor) if floor is not None else None
+    spots where its footprint overlaps the organs already placed (``others``: their footprints)
+    by at most 35 % of the smaller radius (organs lie side by side; interpenetrating ones make
+    slivers no real view shows). ``floor_v``: the floor's world vertices, if known."""
+    if floor is not None and floor_v is None:
+        floor_v = coverage.world_vertices(floor)
     best, best_overlap = np.eye(4), np.inf
+    hull = _hull_vertices(inst)  # the trial poses only turn it about z
     for _ in range(12):
         xy = rng.uniform(-a.spread_m, a.spread_m, 2) if a.placement == "surface" else np.zeros(2)
         heading = rng.uniform(0, 2 * math.pi)
         z = _floor_height(floor, xy, floor_v) - 0.003 if floor is not None else 0.0
         T = _yaw(heading, np.array([xy[0], xy[1], z]))
         inst.object2world = T
-        c, rad = _footprint(inst)
+        c, rad = _footprint(inst, hull)
         overlap = float(max([(rad + r2 - np.linalg.norm(c - c2)) / min(rad, r2) for c2, r2 in others], default=0.0))
         if overlap < best_overlap:
             best, best_overlap = T, overlap
@@ -387,7 +406,8 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
     tools: list[tuple[Instance, dict]] = []
     in_view: list[tuple[Instance, dict]] = []
     held: list[tuple[Instance, dict]] = []
-    placed: list[Instance] = []
+    footprints: list[tuple[np.ndarray, float]] = []  # of the organs placed so far
+    floor_v: np.ndarray | None = None
     for c, a in enumerate(recipe.scene.assets):
         for k in range(round(a.count.sample(rng))):
             parts, rec = draw_asset(a, rng, recipe, effects["blood_coverage"])
@@ -407,10 +427,11 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
                 held.append((inst, rec))
                 continue
             if parts[0].role in ("floor", "ceiling"):
-                floor = inst if parts[0].role == "floor" and floor is None else floor
+                if parts[0].role == "floor" and floor is None:
+                    floor, floor_v = inst, coverage.world_vertices(inst)
             else:
-                inst.object2world = _rest_on_floor(inst, a, rng, floor, placed)
-                placed.append(inst)
+                inst.object2world = _rest_on_floor(inst, a, rng, floor, footprints, floor_v)
+                footprints.append(_footprint(inst))
             rec["position_m"] = inst.object2world[:3, 3].tolist()
             instances.append(inst)
             inst_params.append(rec)
@@ -428,6 +449,7 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
 
     # Camera pose: look at a point on an upward-facing tissue surface, then check the view.
     rejected: dict[str, int] = {}
+    solid = coverage.TissueIndex(instances)  # the instances do not move while the camera is drawn
     for _ in range(MAX_POSE_TRIES):
         inst = targets[int(rng.integers(len(targets)))]
         wv = coverage.world_vertices(inst)
@@ -449,10 +471,10 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
         cam2world = stereo_rig.look_at_cam2world(eye, target, roll)
         # The scope shaft: the optical axis turned by the scope angle towards image up.
         shaft = cam2world[:3, :3] @ np.array([0.0, -math.sin(scope), math.cos(scope)])
-        reason = coverage.inside_tissue(eye, instances, r.znear_m)
+        reason = solid.inside(eye, r.znear_m)
         if reason is None:
             for s in np.linspace(0.02, SCOPE_LENGTH_M, 6):
-                if coverage.inside_tissue(eye - s * shaft, instances, 0.0, ceilings=False) is not None:
+                if solid.inside(eye - s * shaft, 0.0, ceilings=False) is not None:
                     reason = "scope_shaft_in_tissue"
                     break
         tool_recs: list[dict] = []
