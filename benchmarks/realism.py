@@ -27,7 +27,6 @@ without auto exposure).
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import sys
 import tempfile
@@ -35,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _trees import effects_like_the_worker
 
 ROOT = Path(__file__).resolve().parents[1]
 LIT = (0.1 * 255, 0.98 * 255)
@@ -101,7 +101,6 @@ def render_frames(recipe_path: str, n: int, size: str | None):
         ROOT / recipe_path if not Path(recipe_path).is_absolute() else recipe_path, overrides=overrides
     )
     kinds = {a.class_name: a.kind for a in recipe.scene.assets}
-    takes = inspect.signature(apply_effects).parameters  # older trees (--compare) lack some
     renderer = StageRenderer(recipe.render.width, recipe.render.height, backend=recipe.render.backend)
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(n):
@@ -111,12 +110,7 @@ def render_frames(recipe_path: str, n: int, size: str | None):
             t0 = time.perf_counter()
             eye = renderer.render_stage(stage, textures)["left"]
             dt = time.perf_counter() - t0
-            kw: dict = {"gain": getattr(eye, "gain", 1.0)} if "gain" in takes else {}
-            if "depth" in takes:
-                kw["depth"] = eye.depth_m
-            if "ids" in takes:
-                kw["ids"] = eye.instances
-            rgb = apply_effects(eye.rgb, eye.K, sample.effects, 0, **kw)
+            rgb = effects_like_the_worker(apply_effects, eye, sample.effects, 0)
             tissue_ids = [
                 rec["id"] for rec in sample.params["instances"] if kinds.get(rec["class"], "") not in OBJECT_KINDS
             ]

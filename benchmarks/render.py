@@ -52,7 +52,6 @@ interleaved (the other tree need not have ``--breakdown``: this script's inner c
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import os
 import subprocess
@@ -60,6 +59,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _trees import effects_like_the_worker
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -223,7 +224,13 @@ def breakdown(recipe, samples: int) -> dict[str, float]:
             eyes = renderer.render_scene(scene, cams)
             t4 = time.perf_counter()
             shaded = {
-                eye: EyeRender(_effects(apply_effects, e, sample.effects, j), e.depth_m, e.instances, e.K, e.cam2world)
+                eye: EyeRender(
+                    effects_like_the_worker(apply_effects, e, sample.effects, j),
+                    e.depth_m,
+                    e.instances,
+                    e.K,
+                    e.cam2world,
+                )
                 for j, (eye, e) in enumerate(eyes.items())
             }
             t5 = time.perf_counter()
@@ -245,21 +252,6 @@ def breakdown(recipe, samples: int) -> dict[str, float]:
     out["total_wall_s"] = wall / samples
     out["total_cpu_s"] = cpu / samples
     return out
-
-
-def _effects(apply_effects, e, params: dict, eye: int):
-    """``apply_effects`` as the worker calls it: with the camera head's gain (sensor noise
-    scales with it) and the eye's depth (volumetric smoke) where the tree takes them, without
-    in older trees."""
-    takes = inspect.signature(apply_effects).parameters
-    kw: dict = {}
-    if "gain" in takes and getattr(e, "gain", None) is not None:
-        kw["gain"] = e.gain
-    if "depth" in takes:
-        kw["depth"] = e.depth_m
-    if "ids" in takes:
-        kw["ids"] = e.instances
-    return apply_effects(e.rgb, e.K, params, eye, **kw)
 
 
 def fragments(recipe, samples: int) -> dict[str, float]:
