@@ -291,7 +291,7 @@ def _hull_vertices(inst: Instance) -> np.ndarray:
     then taken in float64)."""
     v = np.concatenate([p.vertices for p in inst.parts])
     idx = cv2.convexHull(v[:, :2].astype(np.float32), returnPoints=False)
-    return v[idx.ravel()]
+    return v[np.asarray(idx, np.int64).ravel()]
 
 
 def _rest_on_floor(
