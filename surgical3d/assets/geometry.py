@@ -3,6 +3,7 @@ normals, and closed UV-mapped primitives (sphere, tube, cylinder, box, tapered b
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -209,35 +210,94 @@ def uv_sphere(n_lat: int, n_lon: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return v, drop_degenerate(v, faces, 1e-12).astype(np.int32), uv
 
 
+#: The texture layout of :func:`cube_sphere`: face k fills tile (k % 3, k // 3) of a 3 x 2 grid of
+#: tiles (columns along u, rows along v), inset by ``CUBE_INSET`` of the tile on each side so
+#: that bilinear filtering stays inside the face's tile.
+CUBE_TILES = (3, 2)
+CUBE_INSET = 0.01
+
+
+def cube_face_axes(k: int) -> tuple[int, float, int, int]:
+    """Face ``k`` (0-5) of :func:`cube_sphere`: (axis it is normal to, its sign, the axis along
+    texture u, the axis along texture v)."""
+    axis, sign = k // 2, (-1.0, 1.0)[k % 2]
+    u_ax, v_ax = [i for i in range(3) if i != axis]
+    return axis, sign, u_ax, v_ax
+
+
 def cube_sphere(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A closed unit sphere without poles: the six faces of a cube, ``n`` x ``n`` quads each,
     pushed onto the sphere with the equal-angle map (near-uniform triangles). Each face has its
-    own vertices and a sixth of the texture (u in [k/6, (k+1)/6]); vertices (N, 3), faces, uv."""
+    own vertices and its own tile of the texture (``CUBE_TILES``; the equal-angle parameter
+    linear in u and v); vertices (N, 3), faces, uv. :func:`smooth_field_cube` fills such a
+    texture without seams at the faces' edges."""
     g = np.tan(np.linspace(-math.pi / 4, math.pi / 4, n + 1))
     a, b = np.meshgrid(g, g, indexing="ij")
+    nu, nv = CUBE_TILES
     verts, faces, uvs = [], [], []
-    k = 0
-    for axis in range(3):
-        for sign in (-1.0, 1.0):
-            u_ax, v_ax = [i for i in range(3) if i != axis]
-            p: np.ndarray = np.zeros((n + 1, n + 1, 3))
-            p[..., axis], p[..., u_ax], p[..., v_ax] = sign, a, b
-            p = p.reshape(-1, 3)
-            f = grid_faces(n + 1, n + 1)
-            if np.cross(np.eye(3)[v_ax], np.eye(3)[u_ax])[axis] * sign < 0:
-                f = f[:, ::-1]
-            uv = np.stack(
-                [
-                    (k + (np.arctan(a) / (math.pi / 2) + 0.5) * 0.98 + 0.01) / 6,
-                    (np.arctan(b) / (math.pi / 2) + 0.5) * 0.98 + 0.01,
-                ],
-                -1,
-            ).reshape(-1, 2)
-            faces.append(f + len(p) * k)
-            verts.append(p / np.linalg.norm(p, axis=1, keepdims=True))
-            uvs.append(uv)
-            k += 1
+    for k in range(6):
+        axis, sign, u_ax, v_ax = cube_face_axes(k)
+        p: np.ndarray = np.zeros((n + 1, n + 1, 3))
+        p[..., axis], p[..., u_ax], p[..., v_ax] = sign, a, b
+        p = p.reshape(-1, 3)
+        f = grid_faces(n + 1, n + 1)
+        if np.cross(np.eye(3)[v_ax], np.eye(3)[u_ax])[axis] * sign < 0:
+            f = f[:, ::-1]
+        s = np.arctan(a) / (math.pi / 2) + 0.5  # the equal-angle parameter in [0, 1]
+        t = np.arctan(b) / (math.pi / 2) + 0.5
+        inner = 1 - 2 * CUBE_INSET
+        uv = np.stack([(k % nu + s * inner + CUBE_INSET) / nu, (k // nu + t * inner + CUBE_INSET) / nv], -1)
+        faces.append(f + len(p) * k)
+        verts.append(p / np.linalg.norm(p, axis=1, keepdims=True))
+        uvs.append(uv.reshape(-1, 2))
     return np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(uvs)
+
+
+#: Cube coordinates are scaled by this before a field is evaluated on them
+#: (:func:`smooth_field_cube`): a face then spans one unit of the field, half the width of a
+#: square texture's [-1, 1], so a blob shows its patterns at about the size they had there.
+CUBE_FIELD_SCALE = 0.5
+
+
+@functools.lru_cache(maxsize=8)
+def _cube_tiles(size: int) -> tuple[tuple[slice, slice, np.ndarray, np.ndarray], ...]:
+    """Per face of :func:`cube_sphere`, its tile of a (size, size) texture (row and column slices)
+    and the cube coordinates along u (a, per column) and v (b, per row) of the texel centres."""
+    nu, nv = CUBE_TILES
+    u = (np.arange(size) + 0.5) / size  # of each texel column
+    v = 1 - (np.arange(size) + 0.5) / size  # of each texel row (row 0 at v = 1)
+    col_tile = np.minimum((u * nu).astype(np.int64), nu - 1)
+    row_tile = np.minimum((v * nv).astype(np.int64), nv - 1)
+    inner = 1 - 2 * CUBE_INSET
+    tiles = []
+    for k in range(6):
+        ci, ri = np.flatnonzero(col_tile == k % nu), np.flatnonzero(row_tile == k // nu)
+        s = (u[ci] * nu - k % nu - CUBE_INSET) / inner  # the equal-angle parameters, as in cube_sphere
+        t = (v[ri] * nv - k // nu - CUBE_INSET) / inner
+        a, b = np.tan((s - 0.5) * math.pi / 2), np.tan((t - 0.5) * math.pi / 2)
+        a.flags.writeable = b.flags.writeable = False
+        tiles.append((slice(ri[0], ri[-1] + 1), slice(ci[0], ci[-1] + 1), a, b))
+    return tuple(tiles)
+
+
+def smooth_field_cube(
+    rng: np.random.Generator, size: int, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
+) -> np.ndarray:
+    """:func:`smooth_field` (same draws from ``rng``) on the (size, size) texture of a
+    :func:`cube_sphere` (row 0 at v = 1): each texel holds the field at the cube point its uv
+    maps to (times ``CUBE_FIELD_SCALE``), so two faces meeting at an edge hold the same values
+    there and a texture built from such fields has no seams. Separable on each face's tile."""
+    dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
+    k_amp = freqs * math.pi * CUBE_FIELD_SCALE
+    out = np.empty((size, size))
+    for k, (rows, cols, a, b) in enumerate(_cube_tiles(size)):
+        axis, sign, u_ax, v_ax = cube_face_axes(k)
+        A = (a[None, :] * dirs[:, u_ax, None] + sign * dirs[:, axis, None]) * k_amp[:, None] + phases[:, None]
+        B = b[None, :] * dirs[:, v_ax, None] * k_amp[:, None]
+        # sin(A + B) summed over the waves, as in smooth_field_grid (rows along v, columns along u).
+        left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
+        out[rows, cols] = np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
+    return out
 
 
 def weld(vertices: np.ndarray, decimals: int = 10) -> tuple[np.ndarray, np.ndarray] | None:

@@ -28,8 +28,9 @@ from .geometry import (
 from .textures import DEFAULT_PROFILE, PROFILES, TextureParams, tissue_texture
 
 
-def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions) -> np.ndarray:
-    """The organ type's texture with the recipe's overrides of its profile."""
+def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions, layout: str = "square") -> np.ndarray:
+    """The organ type's texture with the recipe's overrides of its profile (``layout`` "cube" for
+    :func:`blob` parts, see :func:`~surgical3d.assets.textures.tissue_texture`)."""
     prof, size = PROFILES.get(kind, DEFAULT_PROFILE)
     params = TextureParams(
         prof.mottling if opts.mottling is None else opts.mottling,
@@ -37,7 +38,7 @@ def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions) -
         prof.fat if opts.fat is None else opts.fat,
         opts.blood,
     )
-    return tissue_texture(rng, albedo, opts.texture_size or size, params=params)
+    return tissue_texture(rng, albedo, opts.texture_size or size, params=params, layout=layout)
 
 
 def _dims(rng: np.random.Generator, base_m: tuple[float, ...], scale: float, jitter: float = 0.1) -> np.ndarray:
@@ -89,7 +90,7 @@ def blob(
         v[low, 2] *= 0.35
     v[:, 2] -= v[:, 2].min()
     if texture is None:
-        texture = tissue_texture(rng, albedo)
+        texture = tissue_texture(rng, albedo, layout="cube")
     meta = {f"size_{a}_m": float(2 * r) for a, r in zip("xyz", radii_m)}
     return make_part(name, v, f, uv, albedo, roughness, texture=texture, meta=meta)
 
@@ -121,7 +122,7 @@ def gen_liver(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     bulge underneath; wedge-shaped, under 17 cm across. A single surface, so no lobe hides
     part of another at nearly the same depth."""
     opts = opts or GenOptions()
-    tex = texture_for(rng, "liver", albedo, opts)
+    tex = texture_for(rng, "liver", albedo, opts, layout="cube")
     r = _dims(rng, (0.076, 0.058, 0.034), scale)
     split = rng.uniform(0.15, 0.45)  # where the left lobe begins, in unit x
     notch = rng.uniform(0.15, 0.3)
@@ -163,7 +164,7 @@ def gen_gallbladder(rng, scale, albedo, roughness, opts: GenOptions | None = Non
             roughness,
             flatten_bottom=False,
             shape=pear,
-            texture=texture_for(rng, "gallbladder", albedo, opts),
+            texture=texture_for(rng, "gallbladder", albedo, opts, layout="cube"),
         )
     ]
 
@@ -188,7 +189,7 @@ def gen_kidney(rng, scale, albedo, roughness, opts: GenOptions | None = None):
             albedo,
             roughness,
             shape=bean,
-            texture=texture_for(rng, "kidney", albedo, opts),
+            texture=texture_for(rng, "kidney", albedo, opts, layout="cube"),
         )
     ]
 
@@ -212,7 +213,7 @@ def gen_spleen(rng, scale, albedo, roughness, opts: GenOptions | None = None):
             albedo,
             roughness,
             shape=crescent,
-            texture=texture_for(rng, "spleen", albedo, opts),
+            texture=texture_for(rng, "spleen", albedo, opts, layout="cube"),
         )
     ]
 
@@ -318,7 +319,7 @@ def gen_stomach(rng, scale, albedo, roughness, opts: GenOptions | None = None):
 def gen_fat(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     """A cluster of 3–7 soft flattened fat lobules (1–2.5 cm) in a 6 cm patch."""
     opts = opts or GenOptions()
-    tex = texture_for(rng, "fat", albedo, opts)
+    tex = texture_for(rng, "fat", albedo, opts, layout="cube")
     n = int(rng.integers(3, 8))
     parts = []
     for i in range(n):

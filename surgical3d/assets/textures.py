@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import smooth_field_grid
+from .geometry import smooth_field_cube, smooth_field_grid
 
 
 @dataclass(frozen=True)
@@ -75,15 +75,22 @@ def tissue_texture(
     size: int = 128,
     mottling: float = 0.25,
     params: TextureParams | None = None,
+    layout: str = "square",
 ) -> np.ndarray:
     """(size, size, 3) uint8 sRGB texture: ``albedo`` (linear RGB) mottled by smooth noise, with
     vessels, fat and blood as ``params`` says. ``mottling`` is used when ``params`` is None.
-    Always consumes the same draws from ``rng`` for a given size."""
+    ``layout``: "square" (the patterns over the whole square, for grids and tubes) or "cube"
+    (:func:`~surgical3d.assets.geometry.cube_sphere`'s six tiles, the patterns continuous across
+    the faces' edges: no seams on blobs). Always consumes the same draws from ``rng`` for a
+    given size, whatever the layout."""
+    if layout not in ("square", "cube"):
+        raise ValueError(f"layout must be 'square' or 'cube', got {layout!r}")
     p = params or TextureParams(mottling=mottling)
     f32 = np.float32
+    grid = smooth_field_cube if layout == "cube" else smooth_field_grid
 
     def field(n_waves, freq):
-        return smooth_field_grid(rng, size, n_waves, freq).astype(f32)
+        return grid(rng, size, n_waves, freq).astype(f32)
 
     m = field(8, (1.0, 6.0))
     fine = field(8, (8.0, 20.0))

@@ -106,6 +106,78 @@ def test_texture_stays_near_its_albedo_and_blood_changes_only_the_texture():
     assert 0.15 < stained.mean() < 0.45 and not np.array_equal(clean[0].texture, bloody[0].texture)
 
 
+def _bilinear(tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Texture colours (N, 3) at ``uv`` as a GPU samples them (row 0 at v = 1, texel centres)."""
+    h, w = tex.shape[:2]
+    x, y = uv[:, 0] * w - 0.5, (1 - uv[:, 1]) * h - 0.5
+    x0, y0 = np.clip(np.floor(x).astype(int), 0, w - 2), np.clip(np.floor(y).astype(int), 0, h - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    t = tex.astype(float)
+    return (t[y0, x0] * (1 - fx) + t[y0, x0 + 1] * fx) * (1 - fy) + (
+        t[y0 + 1, x0] * (1 - fx) + t[y0 + 1, x0 + 1] * fx
+    ) * fy
+
+
+def _seam_steps(tex: np.ndarray, seed: int) -> np.ndarray:
+    """Per point where cube faces meet on a blob: the largest colour step (8-bit levels) between
+    the faces' texture samples there."""
+    from surgical3d.assets.organs import blob
+
+    part = blob(np.random.default_rng(seed), "b", (0.03, 0.02, 0.015), 0.1, (0.6, 0.35, 0.3), 0.5, texture=tex)
+    key = np.round(part.vertices / 1e-9).astype(np.int64)
+    _, inv, count = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.ravel()
+    steps = []
+    for g in np.flatnonzero(count > 1):
+        c = _bilinear(tex, part.uv[inv == g])
+        steps.append(np.abs(c[1:] - c[0]).max())
+    return np.array(steps)
+
+
+def test_blob_textures_have_no_seams_where_the_cube_faces_meet():
+    params = TextureParams(0.3, 0.5, 0.2, 0.1)
+    for seed in range(3):
+        cube = tissue_texture(np.random.default_rng(seed), (0.6, 0.35, 0.3), 256, params=params, layout="cube")
+        square = tissue_texture(np.random.default_rng(seed), (0.6, 0.35, 0.3), 256, params=params)
+        steps, old = _seam_steps(cube, seed), _seam_steps(square, seed)
+        assert len(steps) > 100
+        # Continuous fields: under half a level at most edge points (texel sampling of the thin
+        # vessel lines leaves a few larger steps); the square layout (each face a different
+        # strip of one 2D pattern) jumps by tens of levels.
+        assert np.median(steps) < 1.0 and np.percentile(steps, 95) < 16, (seed, np.percentile(steps, [50, 95]))
+        assert np.median(old) > 8
+
+
+def test_cube_fields_are_the_3d_field_at_each_texels_cube_point():
+    import math
+
+    from surgical3d.assets.geometry import CUBE_FIELD_SCALE, CUBE_INSET, smooth_field, smooth_field_cube
+
+    size = 48
+    grid = smooth_field_cube(np.random.default_rng(5), size, 6, (1.0, 4.0))
+    f = smooth_field(np.random.default_rng(5), 6, (1.0, 4.0))
+    # By hand for a few texels: column c, row r -> (u, v) -> tile (k % 3, k // 3) -> equal-angle
+    # parameters -> the point on the face of the cube normal to axis k // 2, sign by k % 2.
+    for r, c in [(0, 0), (5, 20), (23, 47), (24, 0), (47, 31), (30, 16)]:
+        u, v = (c + 0.5) / size, 1 - (r + 0.5) / size
+        col, row = min(int(u * 3), 2), min(int(v * 2), 1)
+        k = row * 3 + col
+        s = (u * 3 - col - CUBE_INSET) / (1 - 2 * CUBE_INSET)
+        t = (v * 2 - row - CUBE_INSET) / (1 - 2 * CUBE_INSET)
+        axis, sign = k // 2, (-1.0, 1.0)[k % 2]
+        u_ax, v_ax = [i for i in range(3) if i != axis]
+        p = np.zeros(3)
+        p[axis], p[u_ax], p[v_ax] = sign, math.tan((s - 0.5) * math.pi / 2), math.tan((t - 0.5) * math.pi / 2)
+        assert grid[r, c] == pytest.approx(float(f(p[None] * CUBE_FIELD_SCALE)[0]), abs=1e-12)
+    # Both layouts draw the same values from the generator.
+    a, b = np.random.default_rng(1), np.random.default_rng(1)
+    tissue_texture(a, (0.5, 0.3, 0.3), 64, layout="cube")
+    tissue_texture(b, (0.5, 0.3, 0.3), 64)
+    assert a.uniform() == b.uniform()
+    with pytest.raises(ValueError, match="layout must be 'square' or 'cube', got 'sphere'"):
+        tissue_texture(a, (0.5, 0.3, 0.3), 64, layout="sphere")
+
+
 def _cube_trimesh():
     import trimesh
 
