@@ -253,51 +253,62 @@ def cube_sphere(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.concatenate(verts), np.concatenate(faces).astype(np.int32), np.concatenate(uvs)
 
 
-#: Cube coordinates are scaled by this before a field is evaluated on them
-#: (:func:`smooth_field_cube`): a face then spans one unit of the field, half the width of a
-#: square texture's [-1, 1], so a blob shows its patterns at about the size they had there.
-CUBE_FIELD_SCALE = 0.5
+#: The unit-sphere points are scaled by this before a field is evaluated on them
+#: (:func:`smooth_field_cube`), so that a blob shows its patterns at about the size a square
+#: texture's [-1, 1] gives them on a sheet.
+CUBE_FIELD_SCALE = 0.65
 
 
-@functools.lru_cache(maxsize=8)
-def _cube_tiles(size: int) -> tuple[tuple[slice, slice, np.ndarray, np.ndarray], ...]:
-    """Per face of :func:`cube_sphere`, its tile of a (size, size) texture (row and column slices)
-    and the cube coordinates along u (a, per column) and v (b, per row) of the texel centres."""
+@functools.lru_cache(maxsize=4)
+def _cube_texel_points(size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y and z (size * size,) float32 of the unit-sphere point of each texel centre of a
+    (size, size) texture of :func:`cube_sphere`, rows first (row 0 at v = 1): tile -> face,
+    (u, v) -> equal-angle parameters -> cube point -> normalised, as the mesh's vertices are.
+    Read-only."""
     nu, nv = CUBE_TILES
     u = (np.arange(size) + 0.5) / size  # of each texel column
-    v = 1 - (np.arange(size) + 0.5) / size  # of each texel row (row 0 at v = 1)
+    v = 1 - (np.arange(size) + 0.5) / size  # of each texel row
     col_tile = np.minimum((u * nu).astype(np.int64), nu - 1)
     row_tile = np.minimum((v * nv).astype(np.int64), nv - 1)
     inner = 1 - 2 * CUBE_INSET
-    tiles = []
+    out = np.empty((size, size, 3))
     for k in range(6):
+        axis, sign, u_ax, v_ax = cube_face_axes(k)
         ci, ri = np.flatnonzero(col_tile == k % nu), np.flatnonzero(row_tile == k // nu)
         s = (u[ci] * nu - k % nu - CUBE_INSET) / inner  # the equal-angle parameters, as in cube_sphere
         t = (v[ri] * nv - k // nu - CUBE_INSET) / inner
-        a, b = np.tan((s - 0.5) * math.pi / 2), np.tan((t - 0.5) * math.pi / 2)
-        a.flags.writeable = b.flags.writeable = False
-        tiles.append((slice(ri[0], ri[-1] + 1), slice(ci[0], ci[-1] + 1), a, b))
-    return tuple(tiles)
+        a, b = np.meshgrid(np.tan((s - 0.5) * math.pi / 2), np.tan((t - 0.5) * math.pi / 2))
+        p = np.empty((*a.shape, 3))
+        p[..., axis], p[..., u_ax], p[..., v_ax] = sign, a, b
+        out[ri[0] : ri[-1] + 1, ci[0] : ci[-1] + 1] = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    xyz = tuple(np.ascontiguousarray(out[..., c].ravel(), np.float32) for c in range(3))
+    for c in xyz:
+        c.flags.writeable = False
+    return xyz[0], xyz[1], xyz[2]
 
 
 def smooth_field_cube(
     rng: np.random.Generator, size: int, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
 ) -> np.ndarray:
     """:func:`smooth_field` (same draws from ``rng``) on the (size, size) texture of a
-    :func:`cube_sphere` (row 0 at v = 1): each texel holds the field at the cube point its uv
-    maps to (times ``CUBE_FIELD_SCALE``), so two faces meeting at an edge hold the same values
-    there and a texture built from such fields has no seams. Separable on each face's tile."""
+    :func:`cube_sphere` (row 0 at v = 1), in float32: each texel holds the field at the
+    unit-sphere point its uv maps to (times ``CUBE_FIELD_SCALE``). The sphere is smooth where the
+    cube faces meet, so a texture built from such fields has neither seams nor kinks along the
+    faces' edges."""
     dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
-    k_amp = freqs * math.pi * CUBE_FIELD_SCALE
-    out = np.empty((size, size))
-    for k, (rows, cols, a, b) in enumerate(_cube_tiles(size)):
-        axis, sign, u_ax, v_ax = cube_face_axes(k)
-        A = (a[None, :] * dirs[:, u_ax, None] + sign * dirs[:, axis, None]) * k_amp[:, None] + phases[:, None]
-        B = b[None, :] * dirs[:, v_ax, None] * k_amp[:, None]
-        # sin(A + B) summed over the waves, as in smooth_field_grid (rows along v, columns along u).
-        left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
-        out[rows, cols] = np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
-    return out
+    k = dirs * (freqs * math.pi * CUBE_FIELD_SCALE)[:, None]
+    x, y, z = _cube_texel_points(size)
+    out = np.zeros(size * size, np.float32)
+    f32 = np.float32
+    for w in range(n_waves):  # wave by wave on contiguous float32 vectors: ~10x a (N, 3) @ (3, W)
+        t = x * f32(k[w, 0])
+        t += y * f32(k[w, 1])
+        t += z * f32(k[w, 2])
+        t += f32(phases[w])
+        np.sin(t, out=t)
+        t *= f32(amps[w])
+        out += t
+    return out.reshape(size, size)
 
 
 def weld(vertices: np.ndarray, decimals: int = 10) -> tuple[np.ndarray, np.ndarray] | None:

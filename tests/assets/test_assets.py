@@ -157,7 +157,8 @@ def test_cube_fields_are_the_3d_field_at_each_texels_cube_point():
     grid = smooth_field_cube(np.random.default_rng(5), size, 6, (1.0, 4.0))
     f = smooth_field(np.random.default_rng(5), 6, (1.0, 4.0))
     # By hand for a few texels: column c, row r -> (u, v) -> tile (k % 3, k // 3) -> equal-angle
-    # parameters -> the point on the face of the cube normal to axis k // 2, sign by k % 2.
+    # parameters -> the point on the face of the cube normal to axis k // 2, sign by k % 2 ->
+    # the unit sphere.
     for r, c in [(0, 0), (5, 20), (23, 47), (24, 0), (47, 31), (30, 16)]:
         u, v = (c + 0.5) / size, 1 - (r + 0.5) / size
         col, row = min(int(u * 3), 2), min(int(v * 2), 1)
@@ -168,7 +169,8 @@ def test_cube_fields_are_the_3d_field_at_each_texels_cube_point():
         u_ax, v_ax = [i for i in range(3) if i != axis]
         p = np.zeros(3)
         p[axis], p[u_ax], p[v_ax] = sign, math.tan((s - 0.5) * math.pi / 2), math.tan((t - 0.5) * math.pi / 2)
-        assert grid[r, c] == pytest.approx(float(f(p[None] * CUBE_FIELD_SCALE)[0]), abs=1e-12)
+        p /= np.linalg.norm(p)
+        assert grid[r, c] == pytest.approx(float(f(p[None] * CUBE_FIELD_SCALE)[0]), abs=2e-6)  # float32
     # Both layouts draw the same values from the generator.
     a, b = np.random.default_rng(1), np.random.default_rng(1)
     tissue_texture(a, (0.5, 0.3, 0.3), 64, layout="cube")
