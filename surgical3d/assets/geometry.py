@@ -311,6 +311,31 @@ def smooth_field_cube(
     return out.reshape(size, size)
 
 
+#: Radius of the circle a tube texture's v runs round (:func:`smooth_field_tube`): 1 / pi, so
+#: the circumference spans 2 units of the field, as a square texture's [-1, 1] does.
+TUBE_FIELD_RADIUS = 1 / math.pi
+
+
+def smooth_field_tube(
+    rng: np.random.Generator, size: int, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
+) -> np.ndarray:
+    """:func:`smooth_field` (same draws from ``rng``) on the (size, size) texture of a
+    :func:`tube` with ``uv_seam`` (row 0 at v = 1): each texel holds the field at the point
+    (x, rho cos 2 pi v, rho sin 2 pi v) of a cylinder, x in [-1, 1] along the columns (u) and rho
+    ``TUBE_FIELD_RADIUS``, so the texture is periodic in v: no seam where the rings close.
+    Separable (the phase is a function of u plus one of v), like :func:`smooth_field_grid`."""
+    dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
+    g = np.linspace(-1.0, 1.0, size)
+    theta = 2 * math.pi * (1 - (np.arange(size) + 0.5) / size)  # 2 pi v of each texel row
+    kf = freqs * math.pi
+    A = g[None, :] * (dirs[:, 0] * kf)[:, None] + phases[:, None]  # (waves, size) over columns
+    B = (np.cos(theta)[None, :] * dirs[:, 1, None] + np.sin(theta)[None, :] * dirs[:, 2, None]) * (
+        kf * TUBE_FIELD_RADIUS
+    )[:, None]  # over rows
+    left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
+    return np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
+
+
 def weld(vertices: np.ndarray, decimals: int = 10) -> tuple[np.ndarray, np.ndarray] | None:
     """Coincident vertices (UV seams) merged: the unique vertices (U, 3) and each vertex's index
     into them (N,); None when no two coincide."""
@@ -400,11 +425,15 @@ def tube(
     caps: bool = True,
     ring_scale: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
     loop: bool = False,
+    uv_seam: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A tube of ``radius`` (scalar or (N,)) around the polyline ``center`` (N, 3): vertices,
     faces (outward), uv (u along the tube, v around). ``caps`` closes the ends with a fan;
     ``loop`` joins the last ring to the first (a torus; no caps). ``ring_scale(t, phi)`` may
-    modulate the radius per vertex ((N, R) → (N, R))."""
+    modulate the radius per vertex ((N, R) → (N, R)). ``uv_seam``: each ring gets one more
+    vertex, at the first one's position with v = 1, so the triangles closing the ring run from
+    v = (R - 1) / R to 1 (without it they run back to v = 0 and squeeze the whole texture into
+    one strip); for textures periodic in v (``tissue_texture(..., layout="tube")``)."""
     n = len(center)
     r = np.broadcast_to(np.asarray(radius, float), (n,))
     _, side, nrm = _frames(center)
@@ -412,20 +441,33 @@ def tube(
     t = np.linspace(0.0, 1.0, n)
     rr = r[:, None] * (ring_scale(t[:, None], phi[None, :]) if ring_scale is not None else 1.0)
     ring = np.cos(phi)[None, :, None] * side[:, None, :] + np.sin(phi)[None, :, None] * nrm[:, None, :]
-    v = (center[:, None, :] + rr[..., None] * ring).reshape(-1, 3)
-    idx = np.arange(n * n_ring).reshape(n, n_ring)
+    v = center[:, None, :] + rr[..., None] * ring
+    v_uv = phi / (2 * math.pi)
+    if uv_seam:  # the first column again (exactly), at v = 1
+        v = np.concatenate([v, v[:, :1]], axis=1)
+        v_uv = np.append(v_uv, 1.0)
+    cols = v.shape[1]
+    v = v.reshape(-1, 3)
+    idx = np.arange(n * cols).reshape(n, cols)
     # Ring i to ring i + 1 (and the last to the first for a loop): per ring pair, the triangles
     # (a, c, b) around the ring, then (b, c, d).
     a = idx if loop else idx[:-1]
     c = np.roll(idx, -1, axis=0)[: len(a)]
-    b, d = np.roll(a, -1, axis=1), np.roll(c, -1, axis=1)
+    if uv_seam:
+        a, b, c, d = a[:, :-1], a[:, 1:], c[:, :-1], c[:, 1:]
+    else:
+        b, d = np.roll(a, -1, axis=1), np.roll(c, -1, axis=1)
     faces = [np.stack([np.stack([a, c, b], -1), np.stack([b, c, d], -1)], 1).reshape(-1, 3)]
-    uv = np.stack([np.repeat(t, n_ring), np.tile(phi / (2 * math.pi), n)], -1)
+    uv = np.stack([np.repeat(t, cols), np.tile(v_uv, n)], -1)
     if caps and not loop:
-        c0, c1 = n * n_ring, n * n_ring + 1
+        c0, c1 = n * cols, n * cols + 1
+        # Fans round the first and last rings (with uv_seam through the seam vertex, as the sides).
+        first, last = idx[0], idx[-1]
+        first_next, last_next = (first[1:], last[1:]) if uv_seam else (np.roll(first, -1), np.roll(last, -1))
+        first, last = first[: len(first_next)], last[: len(last_next)]
         v = np.concatenate([v, center[[0, -1]]])
-        faces.append(np.stack([np.full(n_ring, c0), idx[0], np.roll(idx[0], -1)], -1))
-        faces.append(np.stack([np.full(n_ring, c1), np.roll(idx[-1], -1), idx[-1]], -1))
+        faces.append(np.stack([np.full(n_ring, c0), first, first_next], -1))
+        faces.append(np.stack([np.full(n_ring, c1), last_next, last], -1))
         uv = np.concatenate([uv, [[0.0, 0.5], [1.0, 0.5]]])
     f = np.concatenate(faces)
     return v, _orient_outward(v, f), uv

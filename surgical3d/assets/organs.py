@@ -30,7 +30,8 @@ from .textures import DEFAULT_PROFILE, PROFILES, TextureParams, tissue_texture
 
 def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions, layout: str = "square") -> np.ndarray:
     """The organ type's texture with the recipe's overrides of its profile (``layout`` "cube" for
-    :func:`blob` parts, see :func:`~surgical3d.assets.textures.tissue_texture`)."""
+    :func:`blob` parts, "tube" for :func:`_smooth_tube` ones; see
+    :func:`~surgical3d.assets.textures.tissue_texture`)."""
     prof, size = PROFILES.get(kind, DEFAULT_PROFILE)
     params = TextureParams(
         prof.mottling if opts.mottling is None else opts.mottling,
@@ -113,7 +114,7 @@ def _smooth_tube(
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(center, axis=0), axis=1))])
     d = np.minimum(arc, arc[-1] - arc) / np.maximum(radius, 1e-12)
     radius = radius * np.sqrt(np.clip(1 - np.clip(1 - d, 0, 1) ** 2, 0.1**2, 1))
-    return tube(center, radius, n_ring, ring_scale=ring_scale)
+    return tube(center, radius, n_ring, ring_scale=ring_scale, uv_seam=True)
 
 
 def gen_liver(rng, scale, albedo, roughness, opts: GenOptions | None = None):
@@ -254,7 +255,7 @@ def gen_small_bowel(rng, scale, albedo, roughness, opts: GenOptions | None = Non
     center[:, 2] = r * 0.85 + 0.25 * r * opts.deformation * field(center / span * 2)
     center[:, :2] -= center[:, :2].mean(0)
     v, f, uv = _smooth_tube(center, r, n_ring_min=24)
-    tex = texture_for(rng, "small_bowel", albedo, opts)
+    tex = texture_for(rng, "small_bowel", albedo, opts, layout="tube")
     meta = {
         "radius_m": r,
         "length_m": float(np.linalg.norm(np.diff(center, axis=0), axis=1).sum()),
@@ -287,7 +288,14 @@ def gen_colon(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     meta = {"radius_m": r, "length_m": length, "haustra_pitch_m": pitch}
     return [
         make_part(
-            "colon", _rest(v), f, uv, albedo, roughness, texture=texture_for(rng, "colon", albedo, opts), meta=meta
+            "colon",
+            _rest(v),
+            f,
+            uv,
+            albedo,
+            roughness,
+            texture=texture_for(rng, "colon", albedo, opts, layout="tube"),
+            meta=meta,
         )
     ]
 
@@ -311,7 +319,14 @@ def gen_stomach(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     meta = {"greater_curvature_m": float((rc + r0 * 0.8) * arc), "fundus_radius_m": r0}
     return [
         make_part(
-            "stomach", _rest(v), f, uv, albedo, roughness, texture=texture_for(rng, "stomach", albedo, opts), meta=meta
+            "stomach",
+            _rest(v),
+            f,
+            uv,
+            albedo,
+            roughness,
+            texture=texture_for(rng, "stomach", albedo, opts, layout="tube"),
+            meta=meta,
         )
     ]
 
@@ -335,7 +350,7 @@ def gen_vessel(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     """A vessel (3–6 mm radius, 10–15 cm) lying on the tissue along a smooth curve, with one to
     three thinner branches."""
     opts = opts or GenOptions()
-    tex = texture_for(rng, "vessel", albedo, opts)
+    tex = texture_for(rng, "vessel", albedo, opts, layout="tube")
     r = rng.uniform(0.003, 0.006) * scale
     length = rng.uniform(0.1, 0.15) * scale
     field = smooth_field(rng, 3, (0.5, 1.2))

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import smooth_field_cube, smooth_field_grid
+from .geometry import smooth_field_cube, smooth_field_grid, smooth_field_tube
 
 
 @dataclass(frozen=True)
@@ -79,15 +79,17 @@ def tissue_texture(
 ) -> np.ndarray:
     """(size, size, 3) uint8 sRGB texture: ``albedo`` (linear RGB) mottled by smooth noise, with
     vessels, fat and blood as ``params`` says. ``mottling`` is used when ``params`` is None.
-    ``layout``: "square" (the patterns over the whole square, for grids and tubes) or "cube"
+    ``layout``: "square" (the patterns over the whole square, for grids), "cube"
     (:func:`~surgical3d.assets.geometry.cube_sphere`'s six tiles, the patterns continuous across
-    the faces' edges: no seams on blobs). Always consumes the same draws from ``rng`` for a
-    given size, whatever the layout."""
-    if layout not in ("square", "cube"):
-        raise ValueError(f"layout must be 'square' or 'cube', got {layout!r}")
+    the faces' edges: no seams on blobs) or "tube" (periodic in v, for
+    :func:`~surgical3d.assets.geometry.tube` with ``uv_seam``: no seam where the rings close).
+    Always consumes the same draws from ``rng`` for a given size, whatever the layout."""
+    grids = {"square": smooth_field_grid, "cube": smooth_field_cube, "tube": smooth_field_tube}
+    if layout not in grids:
+        raise ValueError(f"layout must be one of {sorted(grids)}, got {layout!r}")
     p = params or TextureParams(mottling=mottling)
     f32 = np.float32
-    grid = smooth_field_cube if layout == "cube" else smooth_field_grid
+    grid = grids[layout]
 
     def field(n_waves, freq):
         return grid(rng, size, n_waves, freq).astype(f32)

@@ -107,15 +107,15 @@ def test_texture_stays_near_its_albedo_and_blood_changes_only_the_texture():
 
 
 def _bilinear(tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Texture colours (N, 3) at ``uv`` as a GPU samples them (row 0 at v = 1, texel centres)."""
+    """Texture colours (N, 3) at ``uv`` as the renderer samples them: texel centres, row 0 at
+    v = 1, GL_REPEAT wrapping (surgical3d.synth.raster)."""
     h, w = tex.shape[:2]
     x, y = uv[:, 0] * w - 0.5, (1 - uv[:, 1]) * h - 0.5
-    x0, y0 = np.clip(np.floor(x).astype(int), 0, w - 2), np.clip(np.floor(y).astype(int), 0, h - 2)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
     fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, x1, y0, y1 = x0 % w, (x0 + 1) % w, y0 % h, (y0 + 1) % h
     t = tex.astype(float)
-    return (t[y0, x0] * (1 - fx) + t[y0, x0 + 1] * fx) * (1 - fy) + (
-        t[y0 + 1, x0] * (1 - fx) + t[y0 + 1, x0 + 1] * fx
-    ) * fy
+    return (t[y0, x0] * (1 - fx) + t[y0, x1] * fx) * (1 - fy) + (t[y1, x0] * (1 - fx) + t[y1, x1] * fx) * fy
 
 
 def _seam_steps(tex: np.ndarray, seed: int) -> np.ndarray:
@@ -148,6 +148,33 @@ def test_blob_textures_have_no_seams_where_the_cube_faces_meet():
         assert np.median(old) > 8
 
 
+def _wrap_and_row_steps(tex: np.ndarray) -> tuple[float, float]:
+    """Mean colour step between a texture's last and first rows, and the largest mean step
+    between two neighbouring rows inside it."""
+    t = tex.astype(float)
+    return float(np.abs(t[0] - t[-1]).mean()), float(np.abs(np.diff(t, axis=0)).mean(axis=(1, 2)).max())
+
+
+@pytest.mark.parametrize("kind", ["small_bowel", "colon", "stomach", "vessel"])
+def test_tube_organs_close_their_rings_without_a_seam(kind):
+    for seed in range(4):
+        for part in _gen(kind, seed):
+            # No triangle reaches back across the texture (the ring's last one used to run from
+            # v = (R - 1) / R to 0, squeezing the whole texture into a strip along the tube).
+            sides = part.faces[(part.faces < len(part.vertices) - 2).all(1)]  # not the end fans
+            span = np.ptp(part.uv[sides, 1], axis=1)
+            assert len(sides) > 0.95 * len(part.faces) and span.max() < 0.25, (part.name, span.max())
+            # Where the rings close (v = 0 and v = 1 at one position) the renderer's GL_REPEAT
+            # blends the texture's last and first rows: periodic in v, they differ no more than
+            # neighbouring rows inside it do.
+            wrap, rows = _wrap_and_row_steps(part.texture)
+            assert wrap <= rows, (part.name, seed, wrap, rows)
+    for seed in range(4):  # the square layout's first and last rows are unrelated
+        square = tissue_texture(np.random.default_rng(seed), (0.6, 0.35, 0.3), 128, params=TextureParams(0.3, 0.5, 0.2))
+        wrap, rows = _wrap_and_row_steps(square)
+        assert wrap > 1.5 * rows, (seed, wrap, rows)
+
+
 def test_cube_fields_are_the_3d_field_at_each_texels_cube_point():
     import math
 
@@ -176,7 +203,7 @@ def test_cube_fields_are_the_3d_field_at_each_texels_cube_point():
     tissue_texture(a, (0.5, 0.3, 0.3), 64, layout="cube")
     tissue_texture(b, (0.5, 0.3, 0.3), 64)
     assert a.uniform() == b.uniform()
-    with pytest.raises(ValueError, match="layout must be 'square' or 'cube', got 'sphere'"):
+    with pytest.raises(ValueError, match="layout must be one of \\['cube', 'square', 'tube'\\], got 'sphere'"):
         tissue_texture(a, (0.5, 0.3, 0.3), 64, layout="sphere")
 
 
