@@ -317,23 +317,62 @@ TUBE_FIELD_RADIUS = 1 / math.pi
 
 
 def smooth_field_tube(
-    rng: np.random.Generator, size: int, n_waves: int = 6, freq: tuple[float, float] = (1.0, 3.0)
+    rng: np.random.Generator,
+    size: int,
+    n_waves: int = 6,
+    freq: tuple[float, float] = (1.0, 3.0),
+    profile: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """:func:`smooth_field` (same draws from ``rng``) on the (size, size) texture of a
     :func:`tube` with ``uv_seam`` (row 0 at v = 1): each texel holds the field at the point
-    (x, rho cos 2 pi v, rho sin 2 pi v) of a cylinder, x in [-1, 1] along the columns (u) and rho
-    ``TUBE_FIELD_RADIUS``, so the texture is periodic in v: no seam where the rings close.
-    Separable (the phase is a function of u plus one of v), like :func:`smooth_field_grid`."""
+    (x, rho cos 2 pi v, rho sin 2 pi v) of a surface of revolution, so the texture is periodic
+    in v: no seam where the rings close. Without ``profile`` a cylinder, x in [-1, 1] along the
+    columns (u) and rho ``TUBE_FIELD_RADIUS`` (separable, like :func:`smooth_field_grid`);
+    ``profile`` (:func:`tube_profile`: per ring its u, x in [-1, 1] by arc length, and its radius
+    over the largest) shapes it like the tube itself, so that where the tube closes in a dome the
+    field closes too and shows no streaks converging on the apex."""
     dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
-    g = np.linspace(-1.0, 1.0, size)
     theta = 2 * math.pi * (1 - (np.arange(size) + 0.5) / size)  # 2 pi v of each texel row
     kf = freqs * math.pi
-    A = g[None, :] * (dirs[:, 0] * kf)[:, None] + phases[:, None]  # (waves, size) over columns
-    B = (np.cos(theta)[None, :] * dirs[:, 1, None] + np.sin(theta)[None, :] * dirs[:, 2, None]) * (
-        kf * TUBE_FIELD_RADIUS
-    )[:, None]  # over rows
-    left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
-    return np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
+    if profile is None:
+        g = np.linspace(-1.0, 1.0, size)
+        A = g[None, :] * (dirs[:, 0] * kf)[:, None] + phases[:, None]  # (waves, size) over columns
+        B = (np.cos(theta)[None, :] * dirs[:, 1, None] + np.sin(theta)[None, :] * dirs[:, 2, None]) * (
+            kf * TUBE_FIELD_RADIUS
+        )[:, None]  # over rows
+        left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
+        return np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
+    u_ring, x_ring, rho_ring = profile
+    u = (np.arange(size) + 0.5) / size  # of each texel column
+    x = np.interp(u, u_ring, x_ring)
+    rho = np.interp(u, u_ring, rho_ring) * TUBE_FIELD_RADIUS
+    f32 = np.float32
+    cos_t, sin_t = np.cos(theta).astype(f32)[:, None], np.sin(theta).astype(f32)[:, None]
+    out = np.zeros((size, size), f32)
+    for w in range(n_waves):  # not separable: rho depends on u
+        along = (kf[w] * dirs[w, 0] * x + phases[w]).astype(f32)[None, :]
+        t = (cos_t * f32(dirs[w, 1]) + sin_t * f32(dirs[w, 2])) * (kf[w] * rho).astype(f32)[None, :]
+        t += along
+        np.sin(t, out=t)
+        t *= f32(amps[w])
+        out += t
+    return out
+
+
+def tube_profile(vertices: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What :func:`smooth_field_tube` needs of a :func:`tube` mesh: per ring (vertices sharing
+    one u), its u, its centre's arc length along the tube mapped to [-1, 1], and its radius (the
+    largest distance of its vertices from their mean) over the largest. The seam vertices (v = 1,
+    repeating the first of their ring) are left out of the means."""
+    u_ring, inv = np.unique(uv[:, 0], return_inverse=True)
+    inv = inv.ravel()
+    own = uv[:, 1] < 1.0
+    count = np.bincount(inv[own], minlength=len(u_ring))
+    centre = np.stack([np.bincount(inv[own], vertices[own, k], len(u_ring)) / count for k in range(3)], 1)
+    radius = np.zeros(len(u_ring))
+    np.maximum.at(radius, inv, np.linalg.norm(vertices - centre[inv], axis=1))
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
+    return u_ring, 2 * arc / max(arc[-1], 1e-12) - 1, radius / max(radius.max(), 1e-12)
 
 
 def weld(vertices: np.ndarray, decimals: int = 10) -> tuple[np.ndarray, np.ndarray] | None:

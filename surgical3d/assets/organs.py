@@ -23,12 +23,15 @@ from .geometry import (
     relief_field,
     smooth_field,
     tube,
+    tube_profile,
     uv_sphere,
 )
 from .textures import DEFAULT_PROFILE, PROFILES, TextureParams, tissue_texture
 
 
-def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions, layout: str = "square") -> np.ndarray:
+def texture_for(
+    rng: np.random.Generator, kind: str, albedo, opts: GenOptions, layout: str = "square", profile=None
+) -> np.ndarray:
     """The organ type's texture with the recipe's overrides of its profile (``layout`` "cube" for
     :func:`blob` parts, "tube" for :func:`_smooth_tube` ones; see
     :func:`~surgical3d.assets.textures.tissue_texture`)."""
@@ -39,7 +42,7 @@ def texture_for(rng: np.random.Generator, kind: str, albedo, opts: GenOptions, l
         prof.fat if opts.fat is None else opts.fat,
         opts.blood,
     )
-    return tissue_texture(rng, albedo, opts.texture_size or size, params=params, layout=layout)
+    return tissue_texture(rng, albedo, opts.texture_size or size, params=params, layout=layout, profile=profile)
 
 
 def _dims(rng: np.random.Generator, base_m: tuple[float, ...], scale: float, jitter: float = 0.1) -> np.ndarray:
@@ -255,7 +258,7 @@ def gen_small_bowel(rng, scale, albedo, roughness, opts: GenOptions | None = Non
     center[:, 2] = r * 0.85 + 0.25 * r * opts.deformation * field(center / span * 2)
     center[:, :2] -= center[:, :2].mean(0)
     v, f, uv = _smooth_tube(center, r, n_ring_min=24)
-    tex = texture_for(rng, "small_bowel", albedo, opts, layout="tube")
+    tex = texture_for(rng, "small_bowel", albedo, opts, layout="tube", profile=tube_profile(v, uv))
     meta = {
         "radius_m": r,
         "length_m": float(np.linalg.norm(np.diff(center, axis=0), axis=1).sum()),
@@ -294,7 +297,7 @@ def gen_colon(rng, scale, albedo, roughness, opts: GenOptions | None = None):
             uv,
             albedo,
             roughness,
-            texture=texture_for(rng, "colon", albedo, opts, layout="tube"),
+            texture=texture_for(rng, "colon", albedo, opts, layout="tube", profile=tube_profile(v, uv)),
             meta=meta,
         )
     ]
@@ -325,7 +328,7 @@ def gen_stomach(rng, scale, albedo, roughness, opts: GenOptions | None = None):
             uv,
             albedo,
             roughness,
-            texture=texture_for(rng, "stomach", albedo, opts, layout="tube"),
+            texture=texture_for(rng, "stomach", albedo, opts, layout="tube", profile=tube_profile(v, uv)),
             meta=meta,
         )
     ]

@@ -4,6 +4,7 @@ the composer; the profile sets how strongly each pattern shows); a recipe can ov
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -76,20 +77,25 @@ def tissue_texture(
     mottling: float = 0.25,
     params: TextureParams | None = None,
     layout: str = "square",
+    profile: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """(size, size, 3) uint8 sRGB texture: ``albedo`` (linear RGB) mottled by smooth noise, with
     vessels, fat and blood as ``params`` says. ``mottling`` is used when ``params`` is None.
     ``layout``: "square" (the patterns over the whole square, for grids), "cube"
     (:func:`~surgical3d.assets.geometry.cube_sphere`'s six tiles, the patterns continuous across
     the faces' edges: no seams on blobs) or "tube" (periodic in v, for
-    :func:`~surgical3d.assets.geometry.tube` with ``uv_seam``: no seam where the rings close).
-    Always consumes the same draws from ``rng`` for a given size, whatever the layout."""
+    :func:`~surgical3d.assets.geometry.tube` with ``uv_seam``: no seam where the rings close;
+    ``profile``, from :func:`~surgical3d.assets.geometry.tube_profile`, shapes the patterns like
+    the tube so that its domed ends show no streaks). Always consumes the same draws from ``rng``
+    for a given size, whatever the layout."""
     grids = {"square": smooth_field_grid, "cube": smooth_field_cube, "tube": smooth_field_tube}
     if layout not in grids:
         raise ValueError(f"layout must be one of {sorted(grids)}, got {layout!r}")
+    if profile is not None and layout != "tube":
+        raise ValueError(f"a profile shapes 'tube' textures only, not {layout!r} ones")
     p = params or TextureParams(mottling=mottling)
     f32 = np.float32
-    grid = grids[layout]
+    grid = functools.partial(smooth_field_tube, profile=profile) if profile is not None else grids[layout]
 
     def field(n_waves, freq):
         return grid(rng, size, n_waves, freq).astype(f32)

@@ -175,6 +175,32 @@ def test_tube_organs_close_their_rings_without_a_seam(kind):
         assert wrap > 1.5 * rows, (seed, wrap, rows)
 
 
+def test_tube_profile_and_the_field_shaped_by_it():
+    import math
+
+    from surgical3d.assets.geometry import TUBE_FIELD_RADIUS, smooth_field, smooth_field_tube, tube, tube_profile
+
+    # A cone frustum along x, 0.2 m long, radius 0.02 -> 0.01 m: per ring, its u, x by arc
+    # length and its radius over the largest are known by hand.
+    x = np.linspace(0.0, 0.2, 11)
+    v, _, uv = tube(np.c_[x, np.zeros(11), np.zeros(11)], np.linspace(0.02, 0.01, 11), 32, uv_seam=True)
+    u_ring, x_ring, rho_ring = tube_profile(v, uv)
+    np.testing.assert_allclose(u_ring, np.linspace(0, 1, 11), atol=1e-12)
+    np.testing.assert_allclose(x_ring, np.linspace(-1, 1, 11), atol=1e-9)
+    np.testing.assert_allclose(rho_ring, np.linspace(1.0, 0.5, 11), atol=1e-9)
+    # The shaped field at a texel is the 3D field at (x, rho cos 2 pi v, rho sin 2 pi v).
+    size = 40
+    grid = smooth_field_tube(np.random.default_rng(2), size, 5, (1.0, 6.0), profile=(u_ring, x_ring, rho_ring))
+    f = smooth_field(np.random.default_rng(2), 5, (1.0, 6.0))
+    for r, c in [(0, 0), (7, 13), (39, 39), (20, 2)]:
+        u, vv = (c + 0.5) / size, 1 - (r + 0.5) / size
+        rho = (1.0 - 0.5 * u) * TUBE_FIELD_RADIUS
+        p = np.array([[2 * u - 1, rho * math.cos(2 * math.pi * vv), rho * math.sin(2 * math.pi * vv)]])
+        assert grid[r, c] == pytest.approx(float(f(p)[0]), abs=2e-6)  # float32
+    with pytest.raises(ValueError, match="a profile shapes 'tube' textures only, not 'cube' ones"):
+        tissue_texture(np.random.default_rng(0), (0.5, 0.3, 0.3), 32, layout="cube", profile=(u_ring, x_ring, rho_ring))
+
+
 def test_cube_fields_are_the_3d_field_at_each_texels_cube_point():
     import math
 
