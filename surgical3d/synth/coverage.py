@@ -4,6 +4,8 @@ tissue (solid organs by their bounding boxes, sheets by their height field)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .. import stereo_rig
@@ -96,6 +98,47 @@ def view_fractions(tissue_depth: np.ndarray, tool_depth: np.ndarray) -> tuple[fl
     tool = (tool_depth > 0) & ((tissue_depth == 0) | (tool_depth < tissue_depth))
     tissue = (tissue_depth > 0) & ~tool
     return float(tissue.mean()), float(tool.mean())
+
+
+class FloorSurface:
+    """The height of a floor sheet generated on a regular grid (``gen_tissue_bed``: an n x n grid
+    of vertices, rows along y, triangulated by ``grid_faces``) at any (x, y) inside it, exactly
+    on its triangles. :meth:`of` returns None for floors that are not such a grid (user meshes),
+    which then get no settling."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray, z: np.ndarray):
+        self.x, self.y, self.z = x, y, z  # column positions (n,), row positions (n,), heights (n, n)
+
+    @classmethod
+    def of(cls, floor: Instance) -> FloorSurface | None:
+        if len(floor.parts) != 1 or not np.allclose(floor.object2world, np.eye(4)):
+            return None
+        v = world_vertices(floor)
+        n = math.isqrt(len(v))
+        if n < 2 or n * n != len(v):
+            return None
+        g = v.reshape(n, n, 3)
+        x, y = g[0, :, 0], g[:, 0, 1]
+        regular = np.array_equal(g[..., 0], np.broadcast_to(x, (n, n))) and np.array_equal(
+            g[..., 1], np.broadcast_to(y[:, None], (n, n))
+        )
+        if not regular or not (np.all(np.diff(x) > 0) and np.all(np.diff(y) > 0)):
+            return None
+        return cls(x, y, g[..., 2])
+
+    def height(self, xy: np.ndarray) -> np.ndarray:
+        """Heights (N,) at ``xy`` (N, 2), clamped to the sheet's edge outside it. Each grid cell is
+        two triangles split along the diagonal from its (row, col + 1) to its (row + 1, col)
+        corner, as ``grid_faces`` makes them."""
+        x, y, z = self.x, self.y, self.z
+        j = np.clip(np.searchsorted(x, xy[:, 0]) - 1, 0, len(x) - 2)
+        i = np.clip(np.searchsorted(y, xy[:, 1]) - 1, 0, len(y) - 2)
+        s = np.clip((xy[:, 0] - x[j]) / (x[j + 1] - x[j]), 0.0, 1.0)
+        t = np.clip((xy[:, 1] - y[i]) / (y[i + 1] - y[i]), 0.0, 1.0)
+        za, zb, zc, zd = z[i, j], z[i, j + 1], z[i + 1, j], z[i + 1, j + 1]
+        lower = za + s * (zb - za) + t * (zc - za)  # triangle (a, b, c): s + t <= 1
+        upper = zd + (1 - s) * (zc - zd) + (1 - t) * (zb - zd)  # triangle (b, d, c)
+        return np.where(s + t <= 1.0, lower, upper)
 
 
 class TissueIndex:

@@ -26,6 +26,7 @@ from ..assets import (
     load_mesh,
 )
 from ..assets.fluids import film_color, pooled_film
+from ..assets.geometry import welded_normals
 from ..assets.textures import SHADING_INDEX, TISSUE_ALBEDO
 from ..errors import RecipeError
 from ..recipe import UNITS_M, AssetConfig, CameraConfig, EffectsConfig, LightConfig, Recipe
@@ -325,6 +326,34 @@ def _rest_on_floor(
     return best
 
 
+#: Organs settle onto the floor (:func:`_settle`): heights above it within a few of this are
+#: eased by the smooth maximum (d + sqrt(d^2 + 4 c^2)) / 2, so nothing stays below the bed and
+#: the surface meets it tangentially, as soft tissue resting on tissue does.
+SETTLE_SOFTNESS_M = 0.001
+
+
+def _settle(inst: Instance, surface: coverage.FloorSurface) -> None:
+    """Ease the vertices of a tissue instance placed on the floor (``object2world`` a turn about
+    z and a shift) onto the floor's surface, in place: each vertex's height d above the bed
+    becomes the smooth maximum of d and 0 (``SETTLE_SOFTNESS_M``), moved along z only; vertices
+    higher than 8 softnesses (where the change is below 10 nm) keep their place. Normals are
+    recomputed."""
+    c = SETTLE_SOFTNESS_M
+    T = inst.object2world
+    for p in inst.parts:
+        w = stereo_rig.transform(T, p.vertices)
+        d = w[:, 2] - surface.height(w[:, :2])
+        low = d < 8 * c
+        if not low.any():
+            continue
+        lift = np.zeros(len(d))
+        lift[low] = (np.sqrt(d[low] ** 2 + 4 * c * c) - d[low]) / 2  # smooth max(d, 0) - d
+        v = p.vertices.copy()
+        v[:, 2] += lift  # object z is world z: the turn is about z
+        p.vertices = v
+        p.normals = welded_normals(v, p.faces)
+
+
 def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
     ab = b - a
     t = float(np.clip(np.dot(p - a, ab) / np.dot(ab, ab), 0, 1))
@@ -408,6 +437,7 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
     held: list[tuple[Instance, dict]] = []
     footprints: list[tuple[np.ndarray, float]] = []  # of the organs placed so far
     floor_v: np.ndarray | None = None
+    surface: coverage.FloorSurface | None = None  # the floor's exact heights, when it is a grid
     for c, a in enumerate(recipe.scene.assets):
         for k in range(round(a.count.sample(rng))):
             parts, rec = draw_asset(a, rng, recipe, effects["blood_coverage"])
@@ -429,8 +459,11 @@ def draw_sample(recipe: Recipe, index: int, look_at: str = "") -> Sample:
             if parts[0].role in ("floor", "ceiling"):
                 if parts[0].role == "floor" and floor is None:
                     floor, floor_v = inst, coverage.world_vertices(inst)
+                    surface = coverage.FloorSurface.of(inst)
             else:
                 inst.object2world = _rest_on_floor(inst, a, rng, floor, footprints, floor_v)
+                if surface is not None and inst.is_tissue and a.kind != "mesh":  # user meshes keep their shape
+                    _settle(inst, surface)
                 footprints.append(_footprint(inst))
             rec["position_m"] = inst.object2world[:3, 3].tolist()
             instances.append(inst)

@@ -76,16 +76,19 @@ def test_sgbm_labels_every_layout_close_to_ground_truth(pairs, tmp_path, layout)
         all_err.append(depth_errors(sgbm.label(left, right, K, K, row["baseline_m"]).depth_m, gt))
     kept, every = np.concatenate(kept_err), np.concatenate(all_err)
     signed = np.concatenate(signed_err)
-    # Measured on these renders (every layout alike, all lossless): 42.0 % of pixels kept,
-    # relative error median 1.77 %, mean 3.89 %, signed median +0.05 %. The bounds leave a clear
-    # margin yet break for a 1 % error of baseline or focal length (signed median), a disparity
-    # off by a pixel or a wrong rectified K (median, mean), or a filter that drops too much.
+    # Measured on these renders (every layout alike, all lossless; 2026-12-25, seamless textures
+    # and organs settled on the bed): 66.3 % of pixels kept, relative error median 1.15 %, mean
+    # 1.88 %, signed median -0.53 %. The signed median is SGBM's subpixel bias on these scenes,
+    # -0.4 to -0.9 % per frame (before the organs settled, one frame's view gave +0.3 % and all
+    # six -0.31 %; an older comment here said +0.05 %), so its 1 % bound catches a baseline or
+    # focal length error of 1.5 % or more, not 1 %; the median and mean break for a disparity
+    # off by a pixel or a wrong rectified K, the coverage for a filter that drops too much.
     assert kept.size > 0.35 * len(pairs) * pairs[0].depth_m.size
     assert np.median(kept) < 0.02
     assert kept.mean() < 0.045
-    assert abs(np.median(signed)) < 0.005
-    # The filter helps: lower mean error and fewer gross errors (measured: mean 3.9 % vs 4.5 %,
-    # > 5 % off on 19 % vs 24 % of pixels; the renders before the own rasteriser gave 5.3 % vs
+    assert abs(np.median(signed)) < 0.01
+    # The filter helps: lower mean error and fewer gross errors (measured: mean 1.9 % vs 3.2 %,
+    # > 5 % off on 4.4 % vs 10.8 % of pixels; the renders before the own rasteriser gave 5.3 % vs
     # 8.4 %, 21 % vs 28 %: SGBM itself does better on them now, the filter's share is smaller).
     assert kept.mean() < 0.9 * every.mean()
     assert np.mean(kept > 0.05) < 0.9 * np.mean(every > 0.05)

@@ -4,6 +4,7 @@ against geometry worked out by hand."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,3 +89,50 @@ def test_zbuffer_of_a_fronto_parallel_square():
     assert (depth[~inside] == 0).all()
     # Behind the camera: skipped.
     assert (coverage.zbuffer(tris * np.array([1, 1, -1]), np.eye(4), K, 64, 48) == 0).all()
+
+
+def test_floor_surface_is_the_height_of_the_floors_own_triangles():
+    from surgical3d.assets.organs import gen_tissue_bed
+
+    part = gen_tissue_bed(np.random.default_rng(3), 1.0, (0.5, 0.2, 0.2), 0.5, n=9)[0]
+    floor = records.Instance("bed", "/World/Anatomy/bed", 1, [part], np.eye(4))
+    surface = coverage.FloorSurface.of(floor)
+    assert surface is not None
+    xy = np.random.default_rng(0).uniform(-0.29, 0.29, (200, 2))
+    # By brute force: the triangle whose (x, y) holds the point, its plane's height there.
+    tri = part.vertices[part.faces]
+    expected = np.full(len(xy), np.nan)
+    for k, (x, y) in enumerate(xy):
+        a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+        den = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+        l1 = ((x - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (y - a[:, 1])) / den
+        l2 = ((b[:, 0] - a[:, 0]) * (y - a[:, 1]) - (x - a[:, 0]) * (b[:, 1] - a[:, 1])) / den
+        inside = np.flatnonzero((l1 >= -1e-12) & (l2 >= -1e-12) & (l1 + l2 <= 1 + 1e-12))
+        t = inside[0]
+        expected[k] = a[t, 2] + l1[t] * (b[t, 2] - a[t, 2]) + l2[t] * (c[t, 2] - a[t, 2])
+    np.testing.assert_allclose(surface.height(xy), expected, atol=1e-12)
+    # A sheet that is no regular grid, or moved: no surface (its organs are not settled).
+    moved = records.Instance("bed", "/World/Anatomy/bed", 1, [part], _yaw(0.3, np.zeros(3)))
+    assert coverage.FloorSurface.of(moved) is None
+
+
+def test_organs_rest_on_the_bed_without_sinking_into_it():
+    from surgical3d.recipe import load_recipe
+    from surgical3d.synth import draw_sample
+    from surgical3d.synth.sampling import SETTLE_SOFTNESS_M
+
+    recipe = load_recipe(Path(__file__).resolve().parents[2] / "recipes" / "surgical3d.toml")
+    lowest = []
+    for index in range(4):
+        sample = draw_sample(recipe, index)
+        floor = next(i for i in sample.instances if i.parts[0].role == "floor")
+        surface = coverage.FloorSurface.of(floor)
+        assert surface is not None
+        for inst in sample.instances:
+            if inst.is_tissue and inst.parts[0].role == "solid":
+                w = coverage.world_vertices(inst)
+                lowest.append(float((w[:, 2] - surface.height(w[:, :2])).min()))
+    # Every organ above the bed (they were placed 3 mm into it), its lowest point within a
+    # softness of it: resting on it, not floating.
+    assert len(lowest) >= 8
+    assert min(lowest) > 0 and max(lowest) < SETTLE_SOFTNESS_M, lowest
