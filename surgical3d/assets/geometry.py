@@ -77,11 +77,16 @@ def smooth_field_grid(
     kv = dirs[:, 1] * freqs * math.pi
     A = g[None, :] * ku[:, None] + phases[:, None]  # (waves, size) over columns
     B = g[None, :] * kv[:, None]  # over rows
-    # sin(A + B) = sin A cos B + cos A sin B, summed over waves with the amplitudes: one
-    # (size, 2 waves) x (2 waves, size) product. einsum, not matmul: OpenBLAS splits a product
-    # this size over its threads, and with the other cores busy (llvmpipe, the encoder thread,
-    # other workers) each call then waits ~15 ms for them; einsum's single-threaded loop takes
-    # 0.5 ms at 256 (a sample draws ~34 of these fields).
+    return _separable_sum(A, B, amps)
+
+
+def _separable_sum(A: np.ndarray, B: np.ndarray, amps: np.ndarray) -> np.ndarray:
+    """(rows, cols) sum over waves w of amps[w] sin(A[w, col] + B[w, row]), for phases that are
+    a function of the column plus one of the row: sin(A + B) = sin A cos B + cos A sin B, one
+    (rows, 2 waves) x (2 waves, cols) product. einsum, not matmul: OpenBLAS splits a product
+    this size over its threads, and with the other cores busy (llvmpipe, the encoder thread,
+    other workers) each call then waits ~15 ms for them; einsum's single-threaded loop takes
+    0.5 ms at 256 (a sample draws ~34 of these fields)."""
     left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
     return np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
 
@@ -340,8 +345,7 @@ def smooth_field_tube(
         B = (np.cos(theta)[None, :] * dirs[:, 1, None] + np.sin(theta)[None, :] * dirs[:, 2, None]) * (
             kf * TUBE_FIELD_RADIUS
         )[:, None]  # over rows
-        left = np.ascontiguousarray(np.concatenate([np.cos(B), np.sin(B)]).T * np.concatenate([amps, amps]))
-        return np.einsum("iw,wj->ij", left, np.concatenate([np.sin(A), np.cos(A)]))
+        return _separable_sum(A, B, amps)
     u_ring, x_ring, rho_ring = profile
     u = (np.arange(size) + 0.5) / size  # of each texel column
     x = np.interp(u, u_ring, x_ring)

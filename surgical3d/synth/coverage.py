@@ -147,39 +147,32 @@ class TissueIndex:
     floors and ceilings, the bounding box of solid organs."""
 
     def __init__(self, instances: list[Instance]):
-        self.sheets: list[tuple[str, str, np.ndarray]] = []  # class, role, world vertices
-        self.solids: list[tuple[str, np.ndarray, np.ndarray]] = []  # class, box min, box max
-        self.order: list[tuple[bool, int]] = []  # (is a sheet, index): the instances' order
+        # In the instances' order: (class, role, world vertices of a sheet or None, box min, box max).
+        self.entries: list[tuple[str, str, np.ndarray | None, np.ndarray, np.ndarray]] = []
         for inst in instances:
             if not inst.is_tissue:
                 continue
             v = world_vertices(inst)
             role = inst.parts[0].role
-            if role in ("floor", "ceiling"):
-                self.order.append((True, len(self.sheets)))
-                self.sheets.append((inst.class_name, role, v))
-            else:
-                self.order.append((False, len(self.solids)))
-                self.solids.append((inst.class_name, v.min(0), v.max(0)))
+            sheet = v if role in ("floor", "ceiling") else None
+            self.entries.append((inst.class_name, role, sheet, v.min(0), v.max(0)))
 
     def inside(self, point: np.ndarray, margin: float, ceilings: bool = True) -> str | None:
         """:func:`inside_tissue` of ``point`` against the indexed instances."""
-        for is_sheet, k in self.order:
-            if is_sheet:
-                name, role, v = self.sheets[k]
-                if not ceilings and role == "ceiling":
-                    continue
-                near = np.sum((v[:, :2] - point[:2]) ** 2, axis=1) < 0.01**2
-                if not near.any():
-                    continue
-                if role == "floor" and point[2] < v[near, 2].max() + margin:
-                    return f"below_{name}"
-                if role == "ceiling" and point[2] > v[near, 2].min() - margin:
-                    return f"above_{name}"
+        for name, role, sheet, lo, hi in self.entries:
+            if sheet is None:
+                if np.all(point > lo - margin) and np.all(point < hi + margin):
+                    return f"inside_{name}"
                 continue
-            name, lo, hi = self.solids[k]
-            if np.all(point > lo - margin) and np.all(point < hi + margin):
-                return f"inside_{name}"
+            if not ceilings and role == "ceiling":
+                continue
+            near = np.sum((sheet[:, :2] - point[:2]) ** 2, axis=1) < 0.01**2
+            if not near.any():
+                continue
+            if role == "floor" and point[2] < sheet[near, 2].max() + margin:
+                return f"below_{name}"
+            if role == "ceiling" and point[2] > sheet[near, 2].min() - margin:
+                return f"above_{name}"
         return None
 
 
