@@ -499,7 +499,9 @@ def print_scaling(args: argparse.Namespace, size: str, backend: str) -> None:
 def _run_in(args: argparse.Namespace, tree: Path, size: str, backend: str, workers: int, mode: str) -> dict:
     """One inner measurement of ``tree`` (its own package on ``PYTHONPATH``, its own recipe)."""
     other = tree != ROOT
-    cmd = _cmd(args, size, backend, workers, args.recipe, mode=mode, tree=tree if other else None)
+    cmd = _cmd(
+        args, size, backend, workers, args.recipe, per_shard=args.per_shard, mode=mode, tree=tree if other else None
+    )
     env = dict(os.environ, PYTHONPATH=str(tree))
     if mode == "breakdown":
         env["LP_NUM_THREADS"] = "1"
