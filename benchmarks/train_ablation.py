@@ -34,10 +34,12 @@ from surgical3d.train.trainer import lr_at, param_groups
 KEYS = ("img", "true_shape", "pts3d", "valid_mask", "depthmap", "is_metric_scale", "camera_intrinsics")
 
 
-def cached(data: str, split: str, rows: int, resolution: tuple[int, int], first: int = 0) -> tuple[dict, dict]:
+def cached(
+    data: str, split: str, rows: int, resolution: tuple[int, int], first: int = 0, zoom: float = 1.0
+) -> tuple[dict, dict]:
     """Pairs ``first`` to ``first + rows`` of ``split`` as two batched view dicts (tensors only:
-    :data:`KEYS`)."""
-    ds = StereoPairs(data, split=split, resolution=resolution, crop="center")
+    :data:`KEYS`); centre crops, the window shrunk by ``zoom`` (``StereoPairs(crop_zoom=...)``)."""
+    ds = StereoPairs(data, split=split, resolution=resolution, crop="center", crop_zoom=(zoom, zoom))
     items = [ds[i] for i in range(first, min(first + rows, len(ds)))]
     out = []
     for k in range(2):

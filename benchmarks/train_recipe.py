@@ -3,7 +3,7 @@
 Run ``python benchmarks/train_recipe.py --data TRAIN --held HELD [--recipe R.toml] [--seeds 0 1 2]``.
 For each seed it trains ``--recipe`` (default ``recipes/finetune/tiny_cpu.toml``) on TRAIN, then
 evaluates the last checkpoint with :func:`surgical3d.evaluate.evaluate_dataset` at the recipe's
-resolution on HELD (held-out synthetic pairs, all shards) and on real pairs with ground truth
+``eval_resolution`` (default: its training resolution) on HELD (held-out synthetic pairs, all shards) and on real pairs with ground truth
 (``--real``; by default the three Middlebury pairs of ``tests/realdata/``, baselines scaled to
 endoscope depth with ``tests/real_pairs.as_endoscope`` and imported with the middlebury
 importer). Prints per seed and as mean ± standard deviation over seeds: training minutes,
@@ -131,14 +131,15 @@ def main() -> None:
         evals = {}
         for name, data, max_rows in (("synthetic", args.held, args.max_held_rows), ("real", [str(real)], None)):
             summary = evaluate_dataset(
-                checkpoint, data, out_dir=run / f"eval_{name}", resolution=cfg.resolution, max_rows=max_rows
+                checkpoint, data, out_dir=run / f"eval_{name}", resolution=cfg.eval_size(), max_rows=max_rows
             )
             evals[name] = (*_ratio(summary), summary["rows"])
         rows.append((seed, minutes, evals))
         (run / "recipe_check.json").write_text(json.dumps({"minutes": minutes, "evals": evals}, indent=2))
         syn, rl = evals["synthetic"], evals["real"]
         print(
-            f"seed {seed}: {cfg.steps} steps at {cfg.resolution[0]}x{cfg.resolution[1]} in {minutes:.1f} min; "
+            f"seed {seed}: {cfg.steps} steps at {cfg.resolution[0]}x{cfg.resolution[1]} in {minutes:.1f} min "
+            f"(evaluated at {cfg.eval_size()[0]}x{cfg.eval_size()[1]}); "
             f"held-out synthetic AbsRel {syn[0]:.3f} vs constant {syn[1]:.3f} (ratio {syn[0] / syn[1]:.2f}, "
             f"{syn[2]} pairs); real AbsRel {rl[0]:.3f} vs constant {rl[1]:.3f} (ratio {rl[0] / rl[1]:.2f}, "
             f"{rl[2]} pairs)",

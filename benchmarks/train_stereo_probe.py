@@ -1,7 +1,8 @@
 """Does the geometry transformer learn to use the second view? Training on stereograms, measured.
 
 Run ``python benchmarks/train_stereo_probe.py DATA [--steps 2500] [--mode stereogram|renders|mix]``.
-The pairs of DATA's train split are decoded once at ``--resolution`` (centre crop), like
+The pairs of DATA's train split are decoded once at ``--resolution`` (centre crop; ``--zoom Z``: a
+window Z times smaller than the fitted one, so disparities are Z times larger), like
 ``train_ablation.py``; each training batch is used as rendered (``renders``), repainted as
 stereograms (``stereogram``: :mod:`surgical3d.train.stereogram`, a fresh texture every step, so
 only disparity shows depth), or every other batch repainted (``mix``). ``--init`` starts from a
@@ -49,6 +50,12 @@ def main() -> None:
     parser.add_argument("--mode", choices=("stereogram", "renders", "mix"), default="stereogram")
     parser.add_argument("--steps", type=int, default=2500)
     parser.add_argument("--resolution", default="128x96")
+    parser.add_argument(
+        "--zoom",
+        type=float,
+        default=1.0,
+        help="centre crops this much smaller than the fitted one (larger disparities)",
+    )
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--warmup-steps", type=int, default=50)
@@ -66,8 +73,8 @@ def main() -> None:
     torch.set_flush_denormal(True)
     w, h = (int(x) for x in args.resolution.split("x"))
     start = time.perf_counter()
-    train = cached(args.data, "train", args.train_rows, (w, h))
-    held = cached(args.data, args.held_split, args.held_rows, (w, h))
+    train = cached(args.data, "train", args.train_rows, (w, h), zoom=args.zoom)
+    held = cached(args.data, args.held_split, args.held_rows, (w, h), zoom=args.zoom)
     held_sg = painted(*held, np.random.default_rng([args.seed, 1]))
     print(f"cached {len(train[0]['img'])} + {len(held[0]['img'])} pairs in {time.perf_counter() - start:.0f} s")
     cfg = FinetuneConfig(

@@ -300,7 +300,7 @@ def _finetune_options() -> type:
 @bind_options(
     _finetune_options(),
     flags={"out": ("--out", "-o"), "weights": ("--weight",), "num_workers": ("--workers",)},
-    parsers={"resolution": _parse_resolution},
+    parsers={"resolution": _parse_resolution, "eval_resolution": _parse_resolution},
     skip=("extra",),
 )
 def finetune(

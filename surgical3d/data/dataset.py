@@ -22,6 +22,7 @@ forked worker: with OpenCV's pthreads pool started in the parent it deadlocks.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, cast
@@ -85,7 +86,8 @@ class StereoPairs(Dataset):
         num_samples: epoch size with ``weights`` (default: all rows of all datasets).
         names: the ``dataset`` value of each dataset's views (default: directory name).
         is_metric_scale: ``is_metric_scale`` of each dataset's views (bool or one per dataset).
-        crop: "center" or "random" crop window; color_jitter: (b, c, s, h) or None (RGB only);
+        crop: "center" or "random" crop window; crop_zoom: (lo, hi) >= 1, the window shrunk by
+            a zoom drawn log-uniformly per pair (finer pixels, larger disparities); color_jitter: (b, c, s, h) or None (RGB only);
             swap_prob: probability of swapping left and right; hflip_prob: probability of
             mirroring the pair left-right (views.mirror_view); with_instances / with_confidence:
             add ``instance_mask`` / ``confidence`` to each view (see views.ViewOptions).
@@ -116,6 +118,7 @@ class StereoPairs(Dataset):
         names: Sequence[str] | None = None,
         is_metric_scale: bool | Sequence[bool] = True,
         crop: str = "center",
+        crop_zoom: tuple[float, float] = (1.0, 1.0),
         color_jitter: tuple[float, float, float, float] | None = None,
         swap_prob: float = 0.0,
         hflip_prob: float = 0.0,
@@ -136,6 +139,9 @@ class StereoPairs(Dataset):
         self.on_bad_files = check_policy(on_bad_files)
         if crop not in ("center", "random"):
             raise ValueError(f"crop = {crop!r}; known: center, random")
+        zoom = tuple(float(z) for z in crop_zoom)
+        if len(zoom) != 2 or not all(math.isfinite(z) and z >= 1.0 for z in zoom) or zoom[0] > zoom[1]:
+            raise ValueError(f"crop_zoom = {tuple(crop_zoom)}: need (lo, hi) with 1 <= lo <= hi")
         if not 0.0 <= swap_prob <= 1.0:
             raise ValueError(f"swap_prob = {swap_prob}: must lie in [0, 1]")
         if not 0.0 <= hflip_prob <= 1.0:
@@ -174,6 +180,7 @@ class StereoPairs(Dataset):
             with_instances,
             with_confidence,
             float(hflip_prob),
+            cast(tuple[float, float], zoom),
         )
         self.shuffle, self.shuffle_buffer = bool(shuffle), int(shuffle_buffer)
         if batch_size < 1:

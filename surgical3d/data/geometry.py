@@ -10,6 +10,7 @@ between surfaces.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -101,13 +102,24 @@ class CropResize:
 
 
 def plan_crop(
-    width: int, height: int, out_w: int, out_h: int, *, mode: str = "center", rng: np.random.Generator | None = None
+    width: int,
+    height: int,
+    out_w: int,
+    out_h: int,
+    *,
+    mode: str = "center",
+    rng: np.random.Generator | None = None,
+    zoom: float = 1.0,
 ) -> CropResize:
-    """The largest window of the target aspect inside a ``width x height`` image, centred
-    (``mode="center"``) or placed uniformly at random (``"random"``, needs ``rng``), resized to
-    ``out_w x out_h``. The window is the target size divided by one scale, rounded to whole
-    pixels; ``CropResize.apply_K`` accounts for the residual per-axis scale exactly."""
-    s = max(out_w / width, out_h / height)
+    """The largest window of the target aspect inside a ``width x height`` image, shrunk by
+    ``zoom`` (>= 1: a window ``zoom`` times smaller each way, so the output's pixels are ``zoom``
+    times finer than the fitted crop's), centred (``mode="center"``) or placed uniformly at random
+    (``"random"``, needs ``rng``), resized to ``out_w x out_h``. The window is the target size
+    divided by one scale, rounded to whole pixels; ``CropResize.apply_K`` accounts for the
+    residual per-axis scale exactly."""
+    if not zoom >= 1.0 or not math.isfinite(zoom):
+        raise ValueError(f"zoom = {zoom}: must be a finite number >= 1")
+    s = max(out_w / width, out_h / height) * zoom
     w = min(width, max(1, round(out_w / s)))
     h = min(height, max(1, round(out_h / s)))
     if mode == "center":

@@ -46,7 +46,10 @@ class ViewOptions:
     swap_prob: probability that the right view becomes view 1. with_instances / with_confidence:
     add ``instance_mask`` (H, W) int32 and ``confidence`` (H, W) float32. hflip_prob: probability
     that the pair is mirrored left-right (:func:`mirror_view`, both views; a mirrored scene is a
-    valid scene, seen by mirrored cameras).
+    valid scene, seen by mirrored cameras). crop_zoom: (lo, hi), both >= 1: the crop window is
+    the fitted one shrunk by a zoom drawn log-uniformly in [lo, hi] per pair (its pixels that many
+    times finer: stereo disparities that many times larger at the same training size); (1, 1)
+    draws nothing.
     """
 
     crop: str = "center"
@@ -55,6 +58,14 @@ class ViewOptions:
     with_instances: bool = False
     with_confidence: bool = False
     hflip_prob: float = 0.0
+    crop_zoom: tuple[float, float] = (1.0, 1.0)
+
+    def draw_zoom(self, rng: np.random.Generator) -> float:
+        """This pair's crop zoom (1.0 without drawing when the range is (1, 1))."""
+        lo, hi = self.crop_zoom
+        if lo == hi:
+            return float(lo)
+        return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
 
     def columns(self) -> list[str]:
         """The shard columns these views read."""
@@ -228,7 +239,7 @@ def make_pair(
         out_w, out_h = resolution
         if H > W and out_w > out_h:
             out_w, out_h = out_h, out_w
-        cr = plan_crop(W, H, out_w, out_h, mode=options.crop, rng=rng)
+        cr = plan_crop(W, H, out_w, out_h, mode=options.crop, rng=rng, zoom=options.draw_zoom(rng))
     swap = options.swap_prob > 0 and depth_q["right"] is not None and bool(rng.random() < options.swap_prob)
     eyes = ("right", "left") if swap else EYES
     mirror = options.hflip_prob > 0 and bool(rng.random() < options.hflip_prob)

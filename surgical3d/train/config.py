@@ -72,6 +72,11 @@ class FinetuneConfig:
     amp: str = "auto"  # auto (bf16 on CUDA, none on CPU) | bf16 (CPU too) | none
     reset: bool = False  # start RUN over (delete its checkpoint and metrics) instead of resuming
     crop: str = "center"  # center | random: where the training crop window lies (K follows it)
+    crop_zoom: tuple[float, float] = (
+        1.0,
+        1.0,
+    )  # training crop window shrunk by a zoom from lo to hi (log-uniform; finer pixels, larger disparities)
+    eval_resolution: tuple[int, int] | None = None  # held-out size (W, H), whole frames (default: the training size)
     swap_prob: float = 0.0  # probability that a training pair's right view becomes view 1
     hflip_prob: float = 0.0  # probability that a training pair is mirrored left-right (data.views.mirror_view)
     # Stereograms (surgical3d.train.stereogram): the pair repainted so that only disparity shows depth
@@ -120,6 +125,17 @@ class FinetuneConfig:
             raise OptionError("--threads", self.threads, "must be >= 0 (0: torch's default)")
         if self.crop not in ("center", "random"):
             raise OptionError("--crop", self.crop, "must be 'center' or 'random'")
+        zoom = tuple(self.crop_zoom)
+        if len(zoom) != 2 or not all(isinstance(z, int | float) and math.isfinite(z) and z >= 1 for z in zoom):
+            raise OptionError("--crop-zoom", list(zoom), "must be [lo, hi], finite numbers >= 1")
+        if zoom[0] > zoom[1]:
+            raise OptionError("--crop-zoom", list(zoom), "lo must not exceed hi")
+        if self.eval_resolution is not None:
+            ew, eh = self.eval_resolution
+            if ew % multiple or eh % multiple or ew <= 0 or eh <= 0:
+                raise OptionError(
+                    "--eval-resolution", f"{ew}x{eh}", f"width and height must be positive multiples of {multiple}"
+                )
         if self.norm_mode.lstrip("?") not in ("avg_dis", "avg_log1p"):
             raise OptionError("--norm-mode", self.norm_mode, "must be [?]avg_dis or [?]avg_log1p")
         if not (isinstance(self.stereogram_steps, int) and self.stereogram_steps >= 0):
@@ -143,6 +159,11 @@ class FinetuneConfig:
     def training_size(self) -> tuple[int, int]:
         """``resolution``, or the family's default when it is not given."""
         size = self.resolution if self.resolution is not None else DEFAULT_RESOLUTION[model_family(self.preset)]
+        return (int(size[0]), int(size[1]))
+
+    def eval_size(self) -> tuple[int, int]:
+        """``eval_resolution``, or the training size when it is not given."""
+        size = self.eval_resolution if self.eval_resolution is not None else self.training_size()
         return (int(size[0]), int(size[1]))
 
     def resolved(self) -> FinetuneConfig:

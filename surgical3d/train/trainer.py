@@ -156,10 +156,12 @@ def _make_datasets(cfg: FinetuneConfig):
         weights=cfg.weights,
         seed=cfg.seed,
         crop=cfg.crop,
+        crop_zoom=(float(cfg.crop_zoom[0]), float(cfg.crop_zoom[1])),
         swap_prob=cfg.swap_prob,
         hflip_prob=cfg.hflip_prob,
     )
     held = _held_out_specs(cfg)
+    size = cfg.eval_size()  # held-out: whole frames at this size
     splits = {split for _, split in held}
     if not held:  # e.g. pseudo-labels only (all train): train, evaluate nothing, say so
         log.warning("no val or test shards in any --data: the run has no held-out evaluation")

@@ -168,6 +168,51 @@ def test_crop_resize_keeps_K_exact_under_the_pixel_centre_convention():
         np.testing.assert_allclose((v2 - K2[1, 2]) / K2[1, 1], (vs - K[1, 2]) / K[1, 1], atol=1e-12)
 
 
+def test_crop_zoom_shrinks_the_window_and_keeps_K_exact():
+    K = np.array([[328.8, 0.0, 239.5], [0.0, 328.8, 134.5], [0, 0, 1]])
+    fit = plan_crop(480, 270, 192, 144)
+    assert (fit.w, fit.h) == (360, 270)
+    # 1.875 times the fitted 0.533 scale is the source's own pixels: a 192 x 144 window, unscaled.
+    native = plan_crop(480, 270, 192, 144, zoom=1.875)
+    assert (native.w, native.h, native.x0, native.y0) == (192, 144, 144, 63)
+    np.testing.assert_allclose(native.apply_K(K), [[328.8, 0, 239.5 - 144], [0, 328.8, 134.5 - 63], [0, 0, 1]])
+    for zoom in (1.0, 1.3, 2.0, 4.5):
+        cr = plan_crop(480, 270, 192, 144, mode="random", rng=np.random.default_rng(1), zoom=zoom)
+        assert 0 <= cr.x0 <= 480 - cr.w and 0 <= cr.y0 <= 270 - cr.h
+        assert abs(cr.h - 270 / zoom) <= 0.5 and abs(cr.w - 360 / zoom) <= 0.5
+        K2 = cr.apply_K(K)
+        u2, v2 = np.meshgrid(np.arange(192, dtype=float), np.arange(144, dtype=float))
+        us, vs = cr.source_pixel(u2, v2)
+        np.testing.assert_allclose((u2 - K2[0, 2]) / K2[0, 0], (us - K[0, 2]) / K[0, 0], atol=1e-12)
+        np.testing.assert_allclose((v2 - K2[1, 2]) / K2[1, 1], (vs - K[1, 2]) / K[1, 1], atol=1e-12)
+    for bad in (0.5, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="zoom"):
+            plan_crop(480, 270, 192, 144, zoom=bad)
+
+
+def test_crop_zoom_draws_per_pair_within_its_range_and_keeps_the_geometry(planes):
+    stored = _stored(planes)
+    ds = StereoPairs(planes, resolution=(32, 24), crop="random", crop_zoom=(1.0, 2.0), seed=5)
+    fx = []
+    for i in range(len(ds)):
+        v1, v2 = ds[i]
+        row = stored[v1["instance"].split("/")[0]]
+        c2w = {e: np.array(row[f"{e}_cam2world"]).reshape(4, 4) for e in ("left", "right")}
+        _check_geometry(v1, c2w["left"], c2w["left"])
+        _check_geometry(v2, c2w["left"], c2w["right"])
+        fx.append(v1["camera_intrinsics"][0, 0] / np.array(row["left_K"]).reshape(3, 3)[0, 0])
+    fit = 32 / plan_crop(W, H, 32, 24).w
+    zooms = np.array(fx) / fit
+    assert zooms.min() >= 1.0 - 0.05 and zooms.max() <= 2.0 + 0.1 and zooms.max() - zooms.min() > 0.3
+    # A range of one value draws nothing: the pairs equal those of the same seed without zoom.
+    a = StereoPairs(planes, resolution=(32, 24), crop="random", seed=5)[4][0]
+    b = StereoPairs(planes, resolution=(32, 24), crop="random", crop_zoom=(1.0, 1.0), seed=5)[4][0]
+    np.testing.assert_array_equal(a["img"].numpy(), b["img"].numpy())
+    for bad in ((0.9, 2.0), (2.0, 1.5), (1.0, float("inf")), (1.0,)):
+        with pytest.raises(ValueError, match=r"crop_zoom = .*need \(lo, hi\) with 1 <= lo <= hi"):
+            StereoPairs(planes, resolution=(32, 24), crop_zoom=bad)
+
+
 def test_resized_pixels_follow_the_same_mapping(tmp_path):
     """A ramp image I = 2u + v resized: each output pixel holds the ramp at its source position."""
     from surgical3d.data.geometry import resize_depth, resize_image

@@ -119,3 +119,19 @@ def test_finetune_config_checks_and_passes_the_probabilities(planes, tmp_path):
     cfg.validate()
     train, _ = _make_datasets(cfg.resolved())
     assert (train.options.swap_prob, train.options.hflip_prob) == (0.5, 0.25)
+
+
+def test_finetune_config_checks_and_passes_crop_zoom_and_eval_resolution(planes, tmp_path):
+    base = {"data": [str(planes)], "out": str(tmp_path), "resolution": (32, 16)}
+    for bad, rule in (((0.5, 2.0), ">= 1"), ((2.0, 1.0), "lo must not exceed hi"), ((1.0, float("nan")), ">= 1")):
+        with pytest.raises(OptionError, match=rf"--crop-zoom.*{rule}"):
+            FinetuneConfig(**base, crop_zoom=bad).validate()
+    with pytest.raises(OptionError, match=r"--eval-resolution.*multiples of 16"):
+        FinetuneConfig(**base, eval_resolution=(40, 24)).validate()
+    cfg = FinetuneConfig(**base, crop="random", crop_zoom=(1.5, 2.0), eval_resolution=(48, 32))
+    cfg.validate()
+    train, held = _make_datasets(cfg.resolved())
+    assert train.options.crop_zoom == (1.5, 2.0) and cfg.eval_size() == (48, 32)
+    if held is not None:
+        assert held[0][0]["img"].shape[1:] == (32, 48) and held.options.crop_zoom == (1.0, 1.0)
+    assert FinetuneConfig(**base).eval_size() == (32, 16)
