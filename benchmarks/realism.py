@@ -13,7 +13,9 @@ them) and prints, per statistic, the median and 95th percentile over the frames:
 and the frames darker than 5 % or brighter than 85 % mean luminance. Targets on
 ``recipes/surgical3d.toml`` (>= 64 samples at 1920x1080): clipped median <= 3 %, p95 <= 10 %;
 detail median >= 0.15; tissue R/G 1.25-1.65 and B/G >= 0.95 (medians); no frame below 5 % or
-above 85 % luminance. ``--sheet`` writes a contact sheet of full-resolution centre crops.
+above 85 % luminance. ``--sheet`` writes a contact sheet of full-resolution centre crops (of the
+first ``--sheet-frames`` frames, or of ``--sheet-indices I,J,...``; ``--sheet-whole N``: whole
+frames downscaled N times instead, two a row).
 
     python benchmarks/realism.py --recipe recipes/surgical3d.toml --samples 64 --sheet benchmarks/realism.png
     python benchmarks/realism.py --samples 16 --size 960x540            # quicker, while iterating
@@ -152,16 +154,28 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=64)
     p.add_argument("--size", default=None, help="WxH instead of the recipe's size")
     p.add_argument("--sheet", default=None, help="write a contact sheet of full-resolution crops here")
-    p.add_argument("--sheet-frames", type=int, default=12, help="frames on the contact sheet")
+    p.add_argument("--sheet-frames", type=int, default=12, help="frames on the contact sheet (the first N)")
+    p.add_argument("--sheet-indices", default=None, help="comma-separated sample indices on the sheet instead")
+    p.add_argument(
+        "--sheet-whole", type=int, default=0, help="whole frames downscaled this many times instead of centre crops"
+    )
     p.add_argument("--json", default=None, help="also write the per-frame statistics here")
     args = p.parse_args()
 
-    rows, crops, seconds = [], [], []
+    import cv2
+
+    on_sheet = [int(x) for x in args.sheet_indices.split(",")] if args.sheet_indices else list(range(args.sheet_frames))
+    rows, seconds = [], []
+    crops: dict[int, np.ndarray] = {}
     for i, rgb, tissue, dt in render_frames(args.recipe, args.samples, args.size):
         rows.append(frame_stats(rgb, tissue))
         seconds.append(dt)
-        if i < args.sheet_frames:
-            crops.append(centre_crop(rgb))
+        if i in on_sheet:
+            if args.sheet_whole > 1:
+                h, w = rgb.shape[:2]
+                crops[i] = cv2.resize(rgb, (w // args.sheet_whole, h // args.sheet_whole), interpolation=cv2.INTER_AREA)
+            else:
+                crops[i] = centre_crop(rgb)
     summary = summarise(rows)
     lum = np.array([r["luminance"] for r in rows])
     print(f"{args.recipe}: {len(rows)} frames ({args.size or 'recipe size'}), render {np.mean(seconds):.2f} s/pair")
@@ -171,9 +185,12 @@ def main() -> None:
             print(f"{key:<12} {v['median']:>9.3f} {v['p95']:>9.3f}")
     print(f"frames below 5 % luminance: {int((lum < 0.05).sum())}, above 85 %: {int((lum > 0.85).sum())}")
     if args.sheet:
-        import cv2
-
-        cv2.imwrite(args.sheet, contact_sheet(crops)[..., ::-1])
+        missing = [i for i in on_sheet if i not in crops]
+        if missing:
+            raise SystemExit(f"--sheet-indices {missing}: beyond the {args.samples} samples rendered")
+        cv2.imwrite(
+            args.sheet, contact_sheet([crops[i] for i in on_sheet], cols=4 if args.sheet_whole <= 1 else 2)[..., ::-1]
+        )
         print(f"contact sheet: {args.sheet}")
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": summary, "frames": rows}, indent=1))

@@ -319,6 +319,15 @@ def smooth_field_cube(
 #: Radius of the circle a tube texture's v runs round (:func:`smooth_field_tube`): 1 / pi, so
 #: the circumference spans 2 units of the field, as a square texture's [-1, 1] does.
 TUBE_FIELD_RADIUS = 1 / math.pi
+#: Most texture columns (along a tube) per row (round it): a tube ``aspect`` times longer than
+#: its circumference gets ``round(aspect)`` times the columns, up to this, so its texels are
+#: about square on the surface (a 40 cm bowel of 8 cm circumference: 5, capped at 4).
+TUBE_MAX_ASPECT = 4
+
+
+def tube_columns(size: int, aspect: float) -> int:
+    """Columns of a tube texture of ``size`` rows whose length is ``aspect`` circumferences."""
+    return size * int(np.clip(round(aspect), 1, TUBE_MAX_ASPECT))
 
 
 def smooth_field_tube(
@@ -327,32 +336,38 @@ def smooth_field_tube(
     n_waves: int = 6,
     freq: tuple[float, float] = (1.0, 3.0),
     profile: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    aspect: float = 1.0,
 ) -> np.ndarray:
-    """:func:`smooth_field` (same draws from ``rng``) on the (size, size) texture of a
-    :func:`tube` with ``uv_seam`` (row 0 at v = 1): each texel holds the field at the point
-    (x, rho cos 2 pi v, rho sin 2 pi v) of a surface of revolution, so the texture is periodic
-    in v: no seam where the rings close. Without ``profile`` a cylinder, x in [-1, 1] along the
-    columns (u) and rho ``TUBE_FIELD_RADIUS`` (separable, like :func:`smooth_field_grid`);
-    ``profile`` (:func:`tube_profile`: per ring its u, x in [-1, 1] by arc length, and its radius
-    over the largest) shapes it like the tube itself, so that where the tube closes in a dome the
-    field closes too and shows no streaks converging on the apex."""
+    """:func:`smooth_field` (same draws from ``rng``) on the (size, columns) texture of a
+    :func:`tube` with ``uv_seam`` (row 0 at v = 1; ``columns`` = :func:`tube_columns`): each
+    texel holds the field at the point (x, rho cos 2 pi v, rho sin 2 pi v) of a surface of
+    revolution, so the texture is periodic in v: no seam where the rings close. Without
+    ``profile`` a cylinder ``aspect`` circumferences long: x in [-aspect, aspect] along the
+    columns (u) and rho ``TUBE_FIELD_RADIUS`` (the circumference 2 units: the pattern is as
+    fine along the tube as round it; separable, like :func:`smooth_field_grid`); ``profile``
+    (:func:`tube_profile`: per ring its u, x by arc length in the same units, and its radius over
+    the largest) shapes it like the tube itself, so that where the tube closes in a dome the
+    field closes too and shows no streaks converging on the apex, and sets the aspect."""
     dirs, freqs, phases, amps = _waves(rng, n_waves, freq)
     theta = 2 * math.pi * (1 - (np.arange(size) + 0.5) / size)  # 2 pi v of each texel row
     kf = freqs * math.pi
+    if profile is not None:
+        aspect = float(np.max(np.abs(profile[1])))
+    cols = tube_columns(size, aspect)
     if profile is None:
-        g = np.linspace(-1.0, 1.0, size)
-        A = g[None, :] * (dirs[:, 0] * kf)[:, None] + phases[:, None]  # (waves, size) over columns
+        g = np.linspace(-aspect, aspect, cols)
+        A = g[None, :] * (dirs[:, 0] * kf)[:, None] + phases[:, None]  # (waves, cols) over columns
         B = (np.cos(theta)[None, :] * dirs[:, 1, None] + np.sin(theta)[None, :] * dirs[:, 2, None]) * (
             kf * TUBE_FIELD_RADIUS
         )[:, None]  # over rows
         return _separable_sum(A, B, amps)
     u_ring, x_ring, rho_ring = profile
-    u = (np.arange(size) + 0.5) / size  # of each texel column
+    u = (np.arange(cols) + 0.5) / cols  # of each texel column
     x = np.interp(u, u_ring, x_ring)
     rho = np.interp(u, u_ring, rho_ring) * TUBE_FIELD_RADIUS
     f32 = np.float32
     cos_t, sin_t = np.cos(theta).astype(f32)[:, None], np.sin(theta).astype(f32)[:, None]
-    out = np.zeros((size, size), f32)
+    out = np.zeros((size, cols), f32)
     for w in range(n_waves):  # not separable: rho depends on u
         along = (kf[w] * dirs[w, 0] * x + phases[w]).astype(f32)[None, :]
         t = (cos_t * f32(dirs[w, 1]) + sin_t * f32(dirs[w, 2])) * (kf[w] * rho).astype(f32)[None, :]
@@ -365,7 +380,8 @@ def smooth_field_tube(
 
 def tube_profile(vertices: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """What :func:`smooth_field_tube` needs of a :func:`tube` mesh: per ring (vertices sharing
-    one u), its u, its centre's arc length along the tube mapped to [-1, 1], and its radius (the
+    one u), its u, its centre's arc length along the tube mapped to [-a, a] with a = length /
+    largest circumference (the field's units: a circumference spans 2), and its radius (the
     largest distance of its vertices from their mean) over the largest. The seam vertices (v = 1,
     repeating the first of their ring) are left out of the means."""
     u_ring, inv = np.unique(uv[:, 0], return_inverse=True)
@@ -376,7 +392,9 @@ def tube_profile(vertices: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.n
     radius = np.zeros(len(u_ring))
     np.maximum.at(radius, inv, np.linalg.norm(vertices - centre[inv], axis=1))
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(centre, axis=0), axis=1))])
-    return u_ring, 2 * arc / max(arc[-1], 1e-12) - 1, radius / max(radius.max(), 1e-12)
+    r_max = max(radius.max(), 1e-12)
+    aspect = arc[-1] / (2 * math.pi * r_max)
+    return u_ring, (2 * arc / max(arc[-1], 1e-12) - 1) * aspect, radius / r_max
 
 
 def weld(vertices: np.ndarray, decimals: int = 10) -> tuple[np.ndarray, np.ndarray] | None:

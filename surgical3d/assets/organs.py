@@ -30,7 +30,13 @@ from .textures import DEFAULT_PROFILE, PROFILES, TextureParams, tissue_texture
 
 
 def texture_for(
-    rng: np.random.Generator, kind: str, albedo, opts: GenOptions, layout: str = "square", profile=None
+    rng: np.random.Generator,
+    kind: str,
+    albedo,
+    opts: GenOptions,
+    layout: str = "square",
+    profile=None,
+    aspect: float = 1.0,
 ) -> np.ndarray:
     """The organ type's texture with the recipe's overrides of its profile (``layout`` "cube" for
     :func:`blob` parts, "tube" for :func:`_smooth_tube` ones; see
@@ -42,7 +48,9 @@ def texture_for(
         prof.fat if opts.fat is None else opts.fat,
         opts.blood,
     )
-    return tissue_texture(rng, albedo, opts.texture_size or size, params=params, layout=layout, profile=profile)
+    return tissue_texture(
+        rng, albedo, opts.texture_size or size, params=params, layout=layout, profile=profile, aspect=aspect
+    )
 
 
 def _dims(rng: np.random.Generator, base_m: tuple[float, ...], scale: float, jitter: float = 0.1) -> np.ndarray:
@@ -349,11 +357,17 @@ def gen_fat(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     return parts
 
 
+#: Length over circumference that a vessel's texture is made for (see gen_vessel).
+VESSEL_TEXTURE_ASPECT = 4.0
+
+
 def gen_vessel(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     """A vessel (3–6 mm radius, 10–15 cm) lying on the tissue along a smooth curve, with one to
     three thinner branches."""
     opts = opts or GenOptions()
-    tex = texture_for(rng, "vessel", albedo, opts, layout="tube")
+    # Drawn before the vessel's size (the draws keep their order): its length over its
+    # circumference, 10-15 cm over 19-38 mm, is 2.6-8; the trunk's typical 4.4 rounds to 4.
+    tex = texture_for(rng, "vessel", albedo, opts, layout="tube", aspect=VESSEL_TEXTURE_ASPECT)
     r = rng.uniform(0.003, 0.006) * scale
     length = rng.uniform(0.1, 0.15) * scale
     field = smooth_field(rng, 3, (0.5, 1.2))

@@ -45,6 +45,16 @@ DEFAULT_PROFILE = (TextureParams(0.25, 0.3, 0.0), 256)
 
 FAT_RGB = np.array([0.78, 0.62, 0.37])  # linear; docs/DOMAIN.md fat range centre
 BLOOD_RGB = np.array([0.22, 0.015, 0.015])
+# Blood over tissue is a film the light crosses twice: each channel of the tissue below is seen
+# through exp(-k t) of it, the rest of the light comes back as blood's own (body) colour. The
+# optical thickness k t per channel follows haemoglobin's absorption, ~5x stronger in the green
+# and blue than in the red (Jacques 2013, cited below; oxy- and deoxyhaemoglobin at 550 against
+# 650 nm differ by far more, the 5x is what a film of a few hundred microns leaves after
+# scattering): a thin smear tints the tissue red, a thick pool is BLOOD_RGB. ``t`` runs from 0 at
+# a stain's feathered edge to ~1.6 in its core. [E]
+BLOOD_ABSORPTION = np.array([0.9, 4.5, 4.0])
+#: Width of a stain's feathered edge, in units of its (unit-variance) field.
+BLOOD_EDGE = 0.15
 VESSEL_TINT = np.array([0.7, 0.3, 0.4])
 
 
@@ -78,16 +88,19 @@ def tissue_texture(
     params: TextureParams | None = None,
     layout: str = "square",
     profile: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    aspect: float = 1.0,
 ) -> np.ndarray:
-    """(size, size, 3) uint8 sRGB texture: ``albedo`` (linear RGB) mottled by smooth noise, with
+    """(size, size, 3) uint8 sRGB texture ((size, columns, 3) for "tube", see below): ``albedo`` (linear RGB) mottled by smooth noise, with
     vessels, fat and blood as ``params`` says. ``mottling`` is used when ``params`` is None.
     ``layout``: "square" (the patterns over the whole square, for grids), "cube"
     (:func:`~surgical3d.assets.geometry.cube_sphere`'s six tiles, the patterns continuous across
     the faces' edges: no seams on blobs) or "tube" (periodic in v, for
     :func:`~surgical3d.assets.geometry.tube` with ``uv_seam``: no seam where the rings close;
     ``profile``, from :func:`~surgical3d.assets.geometry.tube_profile`, shapes the patterns like
-    the tube so that its domed ends show no streaks). Always consumes the same draws from ``rng``
-    for a given size, whatever the layout."""
+    the tube so that its domed ends show no streaks; a tube texture has
+    :func:`~surgical3d.assets.geometry.tube_columns` columns for the tube's length over its
+    circumference, ``aspect`` or the profile's, so the patterns are as fine along it as round
+    it). Always consumes the same draws from ``rng`` for a given size, whatever the layout."""
     grids = {"square": smooth_field_grid, "cube": smooth_field_cube, "tube": smooth_field_tube}
     if layout not in grids:
         raise ValueError(f"layout must be one of {sorted(grids)}, got {layout!r}")
@@ -95,7 +108,9 @@ def tissue_texture(
         raise ValueError(f"a profile shapes 'tube' textures only, not {layout!r} ones")
     p = params or TextureParams(mottling=mottling)
     f32 = np.float32
-    grid = functools.partial(smooth_field_tube, profile=profile) if profile is not None else grids[layout]
+    if aspect != 1.0 and layout != "tube":
+        raise ValueError(f"an aspect shapes 'tube' textures only, not {layout!r} ones")
+    grid = functools.partial(smooth_field_tube, profile=profile, aspect=aspect) if layout == "tube" else grids[layout]
 
     def field(n_waves, freq):
         return grid(rng, size, n_waves, freq).astype(f32)
@@ -114,7 +129,7 @@ def tissue_texture(
         line *= f32(weight * min(1.0, 1.5 * p.vessels))
         lines.append(line)
     fat = _quantile_mask(field(6, (1.5, 4.0)), p.fat, 0.15)
-    blood = _quantile_mask(field(5, (1.0, 3.0)) + 0.2 * fine, p.blood, 0.05)
+    blood = _blood_thickness(field(5, (1.0, 3.0)), fine, p.blood)
     # Colour channel by channel on (size, size) planes: numpy is slow on a trailing axis of 3.
     planes = []
     for c in range(3):
@@ -124,9 +139,27 @@ def tissue_texture(
         if p.fat > 0:
             lin += fat * (f32(FAT_RGB[c]) * (1 + 0.1 * m) - lin)
         if p.blood > 0:
-            lin += blood * (f32(BLOOD_RGB[c]) * (1 + 0.3 * fine) - lin)
+            lin = _under_blood(lin, blood, fine, c)
         planes.append(linear_to_srgb8(lin))
     return np.stack(planes, axis=-1)
+
+
+def _blood_thickness(field: np.ndarray, fine: np.ndarray, coverage: float) -> np.ndarray:
+    """Optical thickness (0 where clean) of stains over about ``coverage`` of the texels where
+    ``field + 0.2 fine`` is largest: a feathered edge ``BLOOD_EDGE`` wide, thicker inward."""
+    f = field + 0.2 * fine
+    edge = _quantile_mask(f, coverage, BLOOD_EDGE)
+    if coverage <= 0:
+        return edge
+    core = np.clip((f - np.quantile(f, 1.0 - min(coverage, 1.0))) / (4 * BLOOD_EDGE), 0.0, 1.0)
+    return (edge * (0.4 + 1.2 * core) * (1 + 0.15 * fine)).astype(np.float32)
+
+
+def _under_blood(lin: np.ndarray, t: np.ndarray, fine: np.ndarray, c: int) -> np.ndarray:
+    """Channel ``c`` (linear) of tissue seen through blood of optical thickness ``t``."""
+    T = np.exp(-np.float32(BLOOD_ABSORPTION[c]) * t)
+    body = np.float32(BLOOD_RGB[c]) * (1 + 0.3 * fine)
+    return lin * T + body * (1 - T)
 
 
 def blood_stains(
@@ -140,10 +173,9 @@ def blood_stains(
     h, w = texture.shape[:2]
     field = smooth_field_grid(rng, max(h, w), 5, (1.0, 3.0)).astype(np.float32)[:h, :w]
     fine = smooth_field_grid(rng, max(h, w), 8, (8.0, 20.0)).astype(np.float32)[:h, :w]
-    blood = _quantile_mask(field + 0.2 * fine, coverage, 0.05)[..., None]
+    t = _blood_thickness(field, fine, coverage)
     lin = (texture.astype(np.float32) / 255.0) ** 2.2  # close enough to sRGB's curve for a stain
-    lin = lin * (1 - blood) + BLOOD_RGB.astype(np.float32) * (1 + 0.3 * fine[..., None]) * blood
-    return linear_to_srgb8(lin)
+    return np.stack([linear_to_srgb8(_under_blood(lin[..., c], t, fine, c)) for c in range(3)], axis=-1)
 
 
 def incisions(tex: np.ndarray, rng: np.random.Generator, n: int) -> np.ndarray:

@@ -14,7 +14,7 @@ from surgical3d.assets import (
     face_areas,
     load_mesh,
 )
-from surgical3d.assets.textures import TextureParams, tissue_texture
+from surgical3d.assets.textures import TextureParams, linear_to_srgb8, tissue_texture
 from surgical3d.errors import AssetError
 
 
@@ -155,6 +155,27 @@ def _wrap_and_row_steps(tex: np.ndarray) -> tuple[float, float]:
     return float(np.abs(t[0] - t[-1]).mean()), float(np.abs(np.diff(t, axis=0)).mean(axis=(1, 2)).max())
 
 
+def test_tube_organ_textures_are_as_fine_along_the_tube_as_round_it():
+    """A tube organ's texture has round(length / circumference) columns per row (1 to 4): its
+    texels span about as much along the tube as round it, where a square texture stretched the
+    pattern along a 40 cm bowel ~5 times."""
+    import math
+
+    from surgical3d.assets.geometry import TUBE_MAX_ASPECT, tube_profile
+
+    for kind in ("small_bowel", "colon", "stomach"):
+        for seed in range(3):
+            (part,) = _gen(kind, seed)[:1]
+            _, x_ring, _ = tube_profile(part.vertices, part.uv)
+            aspect = float(x_ring[-1])
+            rows, cols = part.texture.shape[:2]
+            assert cols == rows * min(max(round(aspect), 1), TUBE_MAX_ASPECT), (kind, aspect, part.texture.shape)
+            # Texel extents on the surface: along = length / cols, round = circumference / rows.
+            along_over_round = (2 * aspect / cols) / (2 / rows)
+            assert along_over_round <= 1.5 or cols == rows * TUBE_MAX_ASPECT, (kind, seed, along_over_round)
+    assert math.isclose(_gen("vessel", 0)[0].texture.shape[1] / _gen("vessel", 0)[0].texture.shape[0], 4.0)
+
+
 @pytest.mark.parametrize("kind", ["small_bowel", "colon", "stomach", "vessel"])
 def test_tube_organs_close_their_rings_without_a_seam(kind):
     for seed in range(4):
@@ -181,22 +202,39 @@ def test_tube_profile_and_the_field_shaped_by_it():
     from surgical3d.assets.geometry import TUBE_FIELD_RADIUS, smooth_field, smooth_field_tube, tube, tube_profile
 
     # A cone frustum along x, 0.2 m long, radius 0.02 -> 0.01 m: per ring, its u, x by arc
-    # length and its radius over the largest are known by hand.
+    # length in units of half the largest circumference (so x spans +-0.2 / (2 pi 0.02) = +-5 /
+    # pi) and its radius over the largest are known by hand.
     x = np.linspace(0.0, 0.2, 11)
     v, _, uv = tube(np.c_[x, np.zeros(11), np.zeros(11)], np.linspace(0.02, 0.01, 11), 32, uv_seam=True)
     u_ring, x_ring, rho_ring = tube_profile(v, uv)
+    a = 5 / math.pi
     np.testing.assert_allclose(u_ring, np.linspace(0, 1, 11), atol=1e-12)
-    np.testing.assert_allclose(x_ring, np.linspace(-1, 1, 11), atol=1e-9)
+    np.testing.assert_allclose(x_ring, np.linspace(-a, a, 11), atol=1e-9)
     np.testing.assert_allclose(rho_ring, np.linspace(1.0, 0.5, 11), atol=1e-9)
-    # The shaped field at a texel is the 3D field at (x, rho cos 2 pi v, rho sin 2 pi v).
+    # The shaped field at a texel is the 3D field at (x, rho cos 2 pi v, rho sin 2 pi v); the
+    # texture has round(1.59) = 2 columns per row, so its texels span alike along and round.
     size = 40
     grid = smooth_field_tube(np.random.default_rng(2), size, 5, (1.0, 6.0), profile=(u_ring, x_ring, rho_ring))
+    assert grid.shape == (size, 2 * size)
     f = smooth_field(np.random.default_rng(2), 5, (1.0, 6.0))
-    for r, c in [(0, 0), (7, 13), (39, 39), (20, 2)]:
-        u, vv = (c + 0.5) / size, 1 - (r + 0.5) / size
+    for r, c in [(0, 0), (7, 13), (39, 79), (20, 2), (11, 57)]:
+        u, vv = (c + 0.5) / (2 * size), 1 - (r + 0.5) / size
         rho = (1.0 - 0.5 * u) * TUBE_FIELD_RADIUS
-        p = np.array([[2 * u - 1, rho * math.cos(2 * math.pi * vv), rho * math.sin(2 * math.pi * vv)]])
+        p = np.array([[(2 * u - 1) * a, rho * math.cos(2 * math.pi * vv), rho * math.sin(2 * math.pi * vv)]])
         assert grid[r, c] == pytest.approx(float(f(p)[0]), abs=2e-6)  # float32
+    # The cylinder of a given aspect: x over [-aspect, aspect]; columns capped at 4 per row.
+    cyl = smooth_field_tube(np.random.default_rng(2), size, 5, (1.0, 6.0), aspect=3.0)
+    assert cyl.shape == (size, 3 * size)
+    for r, c in [(0, 0), (17, 100), (39, 119)]:
+        vv = 1 - (r + 0.5) / size
+        xc = -3.0 + 6.0 * c / (3 * size - 1)  # linspace(-3, 3, columns)
+        p = np.array(
+            [[xc, TUBE_FIELD_RADIUS * math.cos(2 * math.pi * vv), TUBE_FIELD_RADIUS * math.sin(2 * math.pi * vv)]]
+        )
+        assert cyl[r, c] == pytest.approx(float(f(p)[0]), abs=2e-5)
+    assert smooth_field_tube(np.random.default_rng(2), size, 5, (1.0, 6.0), aspect=9.0).shape == (size, 4 * size)
+    with pytest.raises(ValueError, match="an aspect shapes 'tube' textures only, not 'square' ones"):
+        tissue_texture(np.random.default_rng(0), (0.5, 0.3, 0.3), 32, aspect=2.0)
     with pytest.raises(ValueError, match="a profile shapes 'tube' textures only, not 'cube' ones"):
         tissue_texture(np.random.default_rng(0), (0.5, 0.3, 0.3), 32, layout="cube", profile=(u_ring, x_ring, rho_ring))
 
@@ -334,9 +372,17 @@ placement = "near_target"
                 assert pw.texture is None and pd.texture is None
                 continue
             assert pw.texture is not None and pd.texture is None  # neither had a texture before
-            near_blood = np.abs(pw.texture.astype(int) - blood_srgb).max(-1) < 40
-            share = near_blood.mean()
-            assert (0.1 < share < 0.4) if iw.class_name == "mesh" else (0.03 < share < 0.25), (iw.class_name, share)
+            # Blood absorbs the green: stained texels are darker in it than the flat albedo; a
+            # stain's feathered edge tints, its core is blood's own colour.
+            flat = linear_to_srgb8(np.asarray(pw.albedo, np.float32)).astype(int)
+            tex = pw.texture.astype(int)
+            stained = flat[1] - tex[..., 1] > 8
+            share = stained.mean()
+            coverage = 0.3 if iw.class_name == "mesh" else 0.15
+            assert coverage * 0.7 < share < coverage * 1.6, (iw.class_name, share)
+            assert (tex[..., 0] >= tex[..., 1])[stained].all()
+            core = tex[..., 1] <= np.quantile(tex[..., 1], 0.25 * coverage)
+            assert np.median(np.abs(tex[core] - blood_srgb).max(-1)) < 40, (iw.class_name, tex[core].mean(0))
 
 
 # --- 1080p shapes (issue 13): tessellation, smooth normals, instrument parts ---------------------

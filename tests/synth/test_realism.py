@@ -96,3 +96,23 @@ def test_new_fields_reject_bad_values_in_one_line(toml, message):
     with pytest.raises(RecipeError) as e:
         loads_recipe(toml, path="r.toml")
     assert str(e.value) == message
+
+
+def test_the_sheet_holds_the_frames_asked_for(tmp_path, monkeypatch):
+    """``--sheet-indices`` picks the frames, ``--sheet-whole N`` puts them whole, N times smaller,
+    two a row; an index beyond the samples rendered is refused."""
+    import cv2
+
+    sheet = tmp_path / "s.png"
+    args = ["realism.py", "--samples", "3", "--size", "192x108", "--sheet", str(sheet)]
+    monkeypatch.setattr(sys, "argv", [*args, "--sheet-indices", "2,0", "--sheet-whole", "2"])
+    realism.main()
+    frames = dict((i, rgb) for i, rgb, _, _ in realism.render_frames("recipes/surgical3d.toml", 3, "192x108"))
+    img = cv2.imread(str(sheet))[..., ::-1]
+    assert img.shape == (54, 192, 3)
+    for k, i in enumerate((2, 0)):
+        small = cv2.resize(frames[i], (96, 54), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(img[:, 96 * k : 96 * (k + 1)], small)
+    monkeypatch.setattr(sys, "argv", [*args, "--sheet-indices", "1,3"])
+    with pytest.raises(SystemExit, match=r"--sheet-indices \[3\]: beyond the 3 samples rendered"):
+        realism.main()
