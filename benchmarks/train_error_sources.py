@@ -41,6 +41,10 @@ def _batch(view: dict) -> dict:
     }
 
 
+#: Smallest slope of log predicted on log true depth that the stretched figure undoes.
+MIN_SLOPE = 0.1
+
+
 def main() -> None:
     import cv2
 
@@ -102,11 +106,14 @@ def main() -> None:
         slopes.append(slope)
         # The prediction's log depth stretched about its median to slope 1: is flattening a bias
         # the metric would reward undoing, or the hedge of an uncertain predictor?
-        stretched = np.exp(np.median(lp) + (lp - np.median(lp)) / slope)
-        stretched *= np.median(gt[valid]) / np.median(stretched)
-        per_image["model stretched to slope 1 per image"].append(
-            float(np.mean(np.abs(stretched - gt[valid]) / gt[valid]))
-        )
+        # An image whose prediction is (nearly) flat or inverted has no slope to undo: left out
+        # of this figure (dividing by its slope would blow the log depths up), and counted.
+        if slope >= MIN_SLOPE:
+            stretched = np.exp(np.median(lp) + (lp - np.median(lp)) / slope)
+            stretched *= np.median(gt[valid]) / np.median(stretched)
+            per_image["model stretched to slope 1 per image"].append(
+                float(np.mean(np.abs(stretched - gt[valid]) / gt[valid]))
+            )
         med = np.median(gt[valid])
         per_image["constant median"].append(float(np.mean(np.abs(med - gt[valid]) / gt[valid])))
         for name, cell in zip(list(per_image)[4:], (16, 8), strict=True):
@@ -120,8 +127,10 @@ def main() -> None:
             f"  {name:13s} {count[name] / count['all'] * 100:5.1f} % of pixels, "
             f"mean AbsRel {err_sum[name] / max(count[name], 1):.3f}, {share:5.1f} % of the error"
         )
+    flat = len(per_image["model"]) - len(per_image["model stretched to slope 1 per image"])
     for name, values in per_image.items():
-        print(f"  per-image mean AbsRel, {name}: {np.mean(values):.3f}")
+        note = f" ({flat} images with a slope below {MIN_SLOPE} left out)" if "stretched" in name and flat else ""
+        print(f"  per-image mean AbsRel, {name}: {np.mean(values) if values else float('nan'):.3f}{note}")
     print(f"  median over images of the slope of log predicted on log true depth: {np.nanmedian(slopes):.2f}")
 
 
