@@ -2,10 +2,11 @@
 
 A rendered pair is cleaner than an endoscope's: exact exposure, no sensor noise, one camera
 pipeline. :func:`augment_pair` degrades the images of a batch of pairs the way a camera does, in
-the camera's order: specular highlights (scene), blur (optics), exposure (sensor gain, clipping),
+the camera's order: relighting and specular highlights (scene), blur (optics), exposure (sensor gain, clipping),
 read and shot noise (sensor), contrast / saturation / white balance (ISP), JPEG (the
 compression). Drawn per pair: the blur, exposure, colour and JPEG quality are the same for both
-eyes (a stereo endoscope's two sensors share one pipeline); highlights and noise are drawn per
+eyes (a stereo endoscope's two sensors share one pipeline), and so is the relighting field (one
+light for both); highlights and noise are drawn per
 view (highlights move with the viewpoint, noise is per sensor). Depth, point maps, masks,
 intrinsics and poses are never touched, so the supervision stays exact.
 
@@ -40,6 +41,7 @@ class AugmentOptions:
     noise: float = 0.0  # read-noise sigma uniform in [0, noise] (images in [0, 1]), shot noise sigma*sqrt(x)
     jpeg_quality: int = 0  # JPEG quality uniform in [jpeg_quality, 95]; 0 = no JPEG
     specular: float = 0.0  # expected saturated highlights per view (Poisson), radius 1-3 % of the width
+    relight: float = 0.0  # smooth illumination field over the frame, log2 gain within [-a, a], a in [0, relight] stops
 
     def validate(self, prefix: str = "--aug-") -> None:
         """OptionError naming the option of a value out of its range."""
@@ -143,7 +145,42 @@ def draw(opts: AugmentOptions, batch: int, rng: np.random.Generator) -> dict[str
             else np.zeros(batch, np.int64)
         ),
         "highlights": rng.poisson(opts.specular, (2, batch)) if opts.specular else np.zeros((2, batch), np.int64),
+        # Drawn last and only when on, so the other draws (and older runs) are unchanged.
+        **(_draw_relight(opts.relight, batch, rng) if opts.relight else {}),
     }
+
+
+#: Waves of a relighting field, and their spatial frequencies in cycles per frame width.
+RELIGHT_WAVES = 3
+RELIGHT_FREQ = (0.3, 1.2)
+
+
+def _draw_relight(stops: float, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {
+        "relight_amp": rng.uniform(0.0, stops, batch),
+        "relight_dir": rng.uniform(0.0, 2 * math.pi, (batch, RELIGHT_WAVES)),
+        "relight_freq": rng.uniform(*RELIGHT_FREQ, (batch, RELIGHT_WAVES)),
+        "relight_phase": rng.uniform(0.0, 2 * math.pi, (batch, RELIGHT_WAVES)),
+    }
+
+
+def relight_gain(p: dict[str, np.ndarray], i: int, height: int, width: int) -> np.ndarray:
+    """(height, width) float32 gain of pair ``i``: 2 ** (amp * F), F a sum of ``RELIGHT_WAVES``
+    plane waves scaled so that max |F| = 1 over the frame. What a real endoscope's light shows
+    that a render's single light at the lens does not: brightness that does not fall off with
+    depth alone (other light sources, reflections, the scope's own vignetting), so that a model
+    cannot read depth from brightness."""
+    x = (np.arange(width) + 0.5) / width
+    y = (np.arange(height) + 0.5) / width  # cycles per frame width on both axes
+    f = np.zeros((height, width))
+    for k in range(RELIGHT_WAVES):
+        c, s = math.cos(p["relight_dir"][i, k]), math.sin(p["relight_dir"][i, k])
+        w = 2 * math.pi * p["relight_freq"][i, k]
+        f += np.cos(w * (c * x[None, :] + s * y[:, None]) + p["relight_phase"][i, k])
+    peak = np.abs(f).max()
+    if peak > 0:
+        f /= peak
+    return (2.0 ** (p["relight_amp"][i] * f)).astype(np.float32)
 
 
 def augment_pair(img1, img2, opts: AugmentOptions, rng: np.random.Generator) -> tuple[Any, Any]:
@@ -159,6 +196,10 @@ def augment_pair(img1, img2, opts: AugmentOptions, rng: np.random.Generator) -> 
     views = []
     for k, img in enumerate((img1, img2)):
         x = (img.detach().float() + 1.0) * 0.5
+        if opts.relight:  # the scene's light, the same field for both eyes of a pair
+            H, W = x.shape[2:]
+            gain = np.stack([relight_gain(p, i, H, W) for i in range(batch)])[:, None]
+            x = (x * torch.from_numpy(gain).to(x)).clamp_(0.0, 1.0)
         if opts.specular:
             x = _highlights(x, p["highlights"][k], rng)
         if opts.blur_px:

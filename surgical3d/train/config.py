@@ -89,6 +89,9 @@ class FinetuneConfig:
     aug_noise: float = 0.0  # read-noise sigma in [0, noise] (image in [0, 1]), plus shot noise
     aug_jpeg_quality: int = 0  # JPEG round trip at a quality in [q, 95]; 0 = off
     aug_specular: float = 0.0  # mean number of saturated highlights added per view
+    aug_relight: float = (
+        0.0  # smooth illumination field, up to +-relight stops over the frame (brightness stops telling depth)
+    )
     extra: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:

@@ -32,7 +32,8 @@ def test_zero_strength_is_the_identity_and_returns_the_inputs():
         AugmentOptions(noise=0.1),
         AugmentOptions(jpeg_quality=20),
         AugmentOptions(specular=3.0),
-        AugmentOptions(exposure_ev=1, colour=0.5, blur_px=1, noise=0.05, jpeg_quality=30, specular=2),
+        AugmentOptions(relight=1.0),
+        AugmentOptions(exposure_ev=1, colour=0.5, blur_px=1, noise=0.05, jpeg_quality=30, specular=2, relight=1),
     ],
 )
 def test_every_degradation_keeps_shape_dtype_range_and_leaves_inputs_alone(opts):
@@ -58,6 +59,35 @@ def test_exposure_is_a_clipped_gain_of_two_to_the_ev_shared_by_both_eyes():
         gain = torch.from_numpy(2.0**ev).float().view(-1, 1, 1, 1)
         expect = ((inp + 1) / 2 * gain).clamp(0, 1) * 2 - 1
         torch.testing.assert_close(out, expect, atol=1e-6, rtol=0)
+
+
+def test_relighting_is_one_smooth_gain_field_per_pair_within_its_stops_for_both_eyes():
+    # Mid-grey images, so nothing clips at +-1 stop: the gain is the output over the input.
+    B, H, W = 4, 48, 64
+    a = torch.full((B, 3, H, W), -0.5)  # 0.25 in [0, 1]
+    opts = AugmentOptions(relight=1.0)
+    p = draw(opts, B, np.random.default_rng(7))
+    x, y = augment_pair(a, a.clone(), opts, np.random.default_rng(7))
+    gain = ((x + 1) / 2 / 0.25).numpy()
+    torch.testing.assert_close(x, y)  # one light for both eyes
+    for i in range(B):
+        g = gain[i, 0]
+        np.testing.assert_allclose(gain[i], np.broadcast_to(g, (3, H, W)), atol=1e-6)  # a grey gain
+        log2 = np.log2(g)
+        # Within +-amp stops, reaching it somewhere (the field is scaled to max |F| = 1).
+        assert np.abs(log2).max() == pytest.approx(p["relight_amp"][i], abs=2e-3)
+        # Smooth: neighbouring pixels differ by at most what the fastest wave allows, 2 pi f amp
+        # stops per frame width (sum of three waves over their peak: at most three times that).
+        step = np.abs(np.diff(log2, axis=1)).max()
+        assert step <= 3 * 2 * np.pi * 1.2 * p["relight_amp"][i] / W + 1e-6
+    assert np.ptp(p["relight_amp"]) > 0.1  # drawn per pair
+    # Off, nothing is drawn for it: the other augmentations' draws stay those of older runs.
+    base = AugmentOptions(exposure_ev=1.0)
+    assert (
+        draw(base, B, np.random.default_rng(3))["ev"].tolist()
+        == draw(AugmentOptions(exposure_ev=1.0, relight=0.5), B, np.random.default_rng(3))["ev"].tolist()
+    )
+    assert "relight_amp" not in draw(base, B, np.random.default_rng(3))
 
 
 def test_contrast_and_saturation_keep_the_mean_grey_and_the_gains_scale_each_channel():
