@@ -243,6 +243,14 @@ def _rest(v: np.ndarray) -> np.ndarray:
     return v
 
 
+def _tube_organ(rng, kind: str, v, f, uv, albedo, roughness, opts: GenOptions, meta: dict) -> list[Part]:
+    """The one part of a tube organ (a :func:`_smooth_tube` mesh): rested on z = 0, with its
+    texture shaped by the tube's own profile."""
+    v = _rest(v)
+    tex = texture_for(rng, kind, albedo, opts, layout="tube", profile=tube_profile(v, uv))
+    return [make_part(kind, v, f, uv, albedo, roughness, texture=tex, meta=meta)]
+
+
 def gen_small_bowel(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     """Loops of small bowel (2.5–3 cm diameter): a meander of straight legs joined by U-turns
     whose inner radius stays positive, draped with a smooth vertical wobble."""
@@ -266,13 +274,12 @@ def gen_small_bowel(rng, scale, albedo, roughness, opts: GenOptions | None = Non
     center[:, 2] = r * 0.85 + 0.25 * r * opts.deformation * field(center / span * 2)
     center[:, :2] -= center[:, :2].mean(0)
     v, f, uv = _smooth_tube(center, r, n_ring_min=24)
-    tex = texture_for(rng, "small_bowel", albedo, opts, layout="tube", profile=tube_profile(v, uv))
     meta = {
         "radius_m": r,
         "length_m": float(np.linalg.norm(np.diff(center, axis=0), axis=1).sum()),
         "legs": float(n_legs),
     }
-    return [make_part("small_bowel", _rest(v), f, uv, albedo, roughness, texture=tex, meta=meta)]
+    return _tube_organ(rng, "small_bowel", v, f, uv, albedo, roughness, opts, meta)
 
 
 def gen_colon(rng, scale, albedo, roughness, opts: GenOptions | None = None):
@@ -297,18 +304,7 @@ def gen_colon(rng, scale, albedo, roughness, opts: GenOptions | None = None):
 
     v, f, uv = _smooth_tube(center, r, ring_scale=haustra, n_ring_min=40)
     meta = {"radius_m": r, "length_m": length, "haustra_pitch_m": pitch}
-    return [
-        make_part(
-            "colon",
-            _rest(v),
-            f,
-            uv,
-            albedo,
-            roughness,
-            texture=texture_for(rng, "colon", albedo, opts, layout="tube", profile=tube_profile(v, uv)),
-            meta=meta,
-        )
-    ]
+    return _tube_organ(rng, "colon", v, f, uv, albedo, roughness, opts, meta)
 
 
 def gen_stomach(rng, scale, albedo, roughness, opts: GenOptions | None = None):
@@ -328,18 +324,7 @@ def gen_stomach(rng, scale, albedo, roughness, opts: GenOptions | None = None):
     )
     v[:, :2] -= center[:, :2].mean(0)
     meta = {"greater_curvature_m": float((rc + r0 * 0.8) * arc), "fundus_radius_m": r0}
-    return [
-        make_part(
-            "stomach",
-            _rest(v),
-            f,
-            uv,
-            albedo,
-            roughness,
-            texture=texture_for(rng, "stomach", albedo, opts, layout="tube", profile=tube_profile(v, uv)),
-            meta=meta,
-        )
-    ]
+    return _tube_organ(rng, "stomach", v, f, uv, albedo, roughness, opts, meta)
 
 
 def gen_fat(rng, scale, albedo, roughness, opts: GenOptions | None = None):

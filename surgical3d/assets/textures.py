@@ -148,10 +148,11 @@ def _blood_thickness(field: np.ndarray, fine: np.ndarray, coverage: float) -> np
     """Optical thickness (0 where clean) of stains over about ``coverage`` of the texels where
     ``field + 0.2 fine`` is largest: a feathered edge ``BLOOD_EDGE`` wide, thicker inward."""
     f = field + 0.2 * fine
-    edge = _quantile_mask(f, coverage, BLOOD_EDGE)
     if coverage <= 0:
-        return edge
-    core = np.clip((f - np.quantile(f, 1.0 - min(coverage, 1.0))) / (4 * BLOOD_EDGE), 0.0, 1.0)
+        return np.zeros_like(f)
+    excess = f - np.quantile(f, 1.0 - min(coverage, 1.0))  # the threshold of _quantile_mask
+    edge = np.clip(excess / BLOOD_EDGE + 0.5, 0.0, 1.0)
+    core = np.clip(excess / (4 * BLOOD_EDGE), 0.0, 1.0)
     return (edge * (0.4 + 1.2 * core) * (1 + 0.15 * fine)).astype(np.float32)
 
 

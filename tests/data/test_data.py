@@ -105,6 +105,15 @@ def _check_geometry(view: dict, first_c2w: np.ndarray, view_c2w: np.ndarray) -> 
     assert np.abs(u - gu)[valid].max() <= 1e-3 and np.abs(v - gv)[valid].max() <= 1e-3
 
 
+def _check_pair_geometry(v1: dict, v2: dict, stored: dict) -> dict:
+    """:func:`_check_geometry` of both views of a pair against its stored row; returns the row."""
+    row = stored[v1["instance"].split("/")[0]]
+    c2w = {e: np.array(row[f"{e}_cam2world"]).reshape(4, 4) for e in ("left", "right")}
+    _check_geometry(v1, c2w["left"], c2w["left"])
+    _check_geometry(v2, c2w["left"], c2w["right"])
+    return row
+
+
 # --------------------------------------------------------------------------------------------
 # View dicts and geometry
 
@@ -139,10 +148,7 @@ def test_pts3d_equals_independent_computation_and_lies_on_the_plane(planes, reso
     ds = StereoPairs(planes, resolution=resolution, crop="random", seed=3)
     for i in (0, 7, 14):
         v1, v2 = ds[i]
-        row = stored[v1["instance"].split("/")[0]]
-        c2w = {e: np.array(row[f"{e}_cam2world"]).reshape(4, 4) for e in ("left", "right")}
-        _check_geometry(v1, c2w["left"], c2w["left"])
-        _check_geometry(v2, c2w["left"], c2w["right"])
+        row = _check_pair_geometry(v1, v2, stored)
         # Analytic truth: both views' points lie on the row's plane (left frame) up to the 10 µm
         # depth quantisation, after any crop / resize.
         d = plane_offset(int(row["frame_index"]))
@@ -196,10 +202,7 @@ def test_crop_zoom_draws_per_pair_within_its_range_and_keeps_the_geometry(planes
     fx = []
     for i in range(len(ds)):
         v1, v2 = ds[i]
-        row = stored[v1["instance"].split("/")[0]]
-        c2w = {e: np.array(row[f"{e}_cam2world"]).reshape(4, 4) for e in ("left", "right")}
-        _check_geometry(v1, c2w["left"], c2w["left"])
-        _check_geometry(v2, c2w["left"], c2w["right"])
+        row = _check_pair_geometry(v1, v2, stored)
         fx.append(v1["camera_intrinsics"][0, 0] / np.array(row["left_K"]).reshape(3, 3)[0, 0])
     fit = 32 / plan_crop(W, H, 32, 24).w
     zooms = np.array(fx) / fit
@@ -251,10 +254,7 @@ def test_rendered_pairs_are_consistent_between_views(rendered):
     total = 0
     for i in range(len(ds)):
         v1, v2 = ds[i]
-        row = stored[v1["instance"].split("/")[0]]
-        c2w = {e: np.array(row[f"{e}_cam2world"]).reshape(4, 4) for e in ("left", "right")}
-        _check_geometry(v1, c2w["left"], c2w["left"])
-        _check_geometry(v2, c2w["left"], c2w["right"])
+        _check_pair_geometry(v1, v2, stored)
         check = stereo_consistency(
             v1["depthmap"],
             v1["camera_intrinsics"].astype(float),
